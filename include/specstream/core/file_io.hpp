@@ -1,0 +1,90 @@
+// The one small I/O interface every module uses for files.
+//
+// All reads and writes of persistent files go through here so that (a) short writes and EINTR
+// are handled in one place, (b) errors become IoError naming the operation and the path, and
+// (c) tests can make the Nth operation of a kind fail (fault injection) to exercise every error
+// path: disk full on the 3rd write, EIO on the first fsync, a failed rename, ...
+//
+// Outputs appear atomically: AtomicFile writes "<final>.tmp.<pid>", and commit() fsyncs it,
+// renames it to its final name and fsyncs the directory. A destroyed, uncommitted AtomicFile
+// removes its temporary, so no half-written file is ever left under a final name.
+#pragma once
+
+#include <cerrno>
+#include <cstddef>
+#include <cstdint>
+#include <memory>
+#include <optional>
+#include <string>
+#include <vector>
+
+namespace specstream::fileio {
+
+// ---- fault injection -------------------------------------------------------------------
+enum class Op { Open, Read, Write, Fsync, Rename };
+
+// Arm a fault: the nth call (1-based, counted from now) of `op` fails with `err`; if
+// `persistent`, every later call fails too. Also armed from the environment variable
+// SPECSTREAM_FAULT="write:3:ENOSPC[:persistent]" (op names: open read write fsync rename;
+// errno names ENOSPC EIO EDQUOT EACCES, or a number) so end-to-end tests can arm a child.
+void arm_fault(Op op, uint64_t nth, int err = EIO, bool persistent = false);
+void disarm_faults();
+// Number of calls of `op` seen since the last arm/disarm (lets tests enumerate sites).
+uint64_t op_count(Op op);
+
+// ---- thin checked wrappers (retry EINTR, loop short writes, throw IoError) ---------------
+int open_for_read(const std::string& path);  // refuses directories with a clear error
+void close_fd(int fd);
+size_t read_some(int fd, void* dst, size_t n, const std::string& path);  // 0 = EOF
+void write_all(int fd, const void* src, size_t n, const std::string& path);
+void pwrite_all(int fd, const void* src, size_t n, uint64_t offset, const std::string& path);
+void pread_all(int fd, void* dst, size_t n, uint64_t offset, const std::string& path);
+void fsync_fd(int fd, const std::string& path);
+void fsync_dir(const std::string& dir);
+void rename_file(const std::string& from, const std::string& to);
+uint64_t file_size(const std::string& path);
+// Creates `dir` and its parents if needed; throws IoError if it cannot.
+void make_dirs(const std::string& dir);
+
+// ---- atomic output file ------------------------------------------------------------------
+class AtomicFile {
+ public:
+  explicit AtomicFile(std::string final_path, size_t buffer_bytes = 1 << 20);
+  ~AtomicFile();  // removes the temporary unless committed
+  AtomicFile(const AtomicFile&) = delete;
+  AtomicFile& operator=(const AtomicFile&) = delete;
+
+  void write(const void* data, size_t n);  // appends, buffered
+  // Writes at an absolute offset (flushes pending appends first); for patching headers.
+  void pwrite(const void* data, size_t n, uint64_t offset);
+  uint64_t size() const { return size_; }
+  void commit();  // flush, fsync, rename to the final name, fsync the directory
+  bool committed() const { return committed_; }
+  const std::string& final_path() const { return final_path_; }
+  const std::string& temp_path() const { return temp_path_; }
+
+ private:
+  void flush();
+  std::string final_path_, temp_path_;
+  int fd_ = -1;
+  std::vector<char> buffer_;
+  size_t buffered_ = 0;
+  uint64_t size_ = 0;
+  bool committed_ = false;
+};
+
+// ---- byte sources for readers ------------------------------------------------------------
+// Readers pull bytes through a ByteSource so the same parser runs on a file or, in fuzz
+// targets and tests, on a buffer in memory. One virtual call per buffer refill, not per byte.
+class ByteSource {
+ public:
+  virtual ~ByteSource() = default;
+  virtual size_t read(void* dst, size_t n) = 0;  // fewer than n only at end of input
+  virtual const std::string& name() const = 0;   // file name used in error messages
+  virtual std::optional<uint64_t> size() const = 0;
+};
+
+std::unique_ptr<ByteSource> open_file_source(const std::string& path);
+std::unique_ptr<ByteSource> memory_source(const void* data, size_t n, std::string name);
+
+}  // namespace specstream::fileio

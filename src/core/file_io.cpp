@@ -1,0 +1,326 @@
+#include "specstream/core/file_io.hpp"
+
+#include <fcntl.h>
+#include <sys/stat.h>
+#include <unistd.h>
+
+#include <array>
+#include <atomic>
+#include <cstdlib>
+#include <cstring>
+#include <filesystem>
+#include <mutex>
+
+#include "specstream/core/error.hpp"
+
+namespace specstream::fileio {
+namespace {
+
+struct FaultState {
+  std::mutex mutex;
+  std::array<uint64_t, 5> counts{};
+  std::array<uint64_t, 5> nth{};  // 0 = not armed
+  std::array<int, 5> err{};
+  std::array<bool, 5> persistent{};
+  bool env_loaded = false;
+};
+
+FaultState& faults() {
+  static FaultState s;
+  return s;
+}
+
+int parse_errno(const std::string& s) {
+  if (s == "ENOSPC") return ENOSPC;
+  if (s == "EIO") return EIO;
+  if (s == "EDQUOT") return EDQUOT;
+  if (s == "EACCES") return EACCES;
+  if (s == "EINTR") return EINTR;
+  return std::atoi(s.c_str());
+}
+
+void load_env_locked(FaultState& s) {
+  if (s.env_loaded) return;
+  s.env_loaded = true;
+  const char* spec = std::getenv("SPECSTREAM_FAULT");
+  if (!spec || !*spec) return;
+  std::string text(spec);
+  std::vector<std::string> parts;
+  size_t start = 0;
+  for (size_t i = 0; i <= text.size(); ++i) {
+    if (i == text.size() || text[i] == ':') {
+      parts.push_back(text.substr(start, i - start));
+      start = i + 1;
+    }
+  }
+  if (parts.size() < 2) return;
+  static const char* names[] = {"open", "read", "write", "fsync", "rename"};
+  for (int k = 0; k < 5; ++k) {
+    if (parts[0] == names[k]) {
+      s.nth[k] = std::strtoull(parts[1].c_str(), nullptr, 10);
+      s.err[k] = parts.size() > 2 ? parse_errno(parts[2]) : EIO;
+      s.persistent[k] = parts.size() > 3 && parts[3] == "persistent";
+    }
+  }
+}
+
+// Counts one call of `op`; returns the errno to fail it with, or 0.
+int fault_check(Op op) {
+  FaultState& s = faults();
+  std::lock_guard lock(s.mutex);
+  load_env_locked(s);
+  const int k = static_cast<int>(op);
+  const uint64_t n = ++s.counts[k];
+  if (s.nth[k] != 0 && (n == s.nth[k] || (s.persistent[k] && n > s.nth[k]))) return s.err[k];
+  return 0;
+}
+
+class FileSource final : public ByteSource {
+ public:
+  explicit FileSource(const std::string& path) : path_(path), fd_(open_for_read(path)) {
+    struct stat st{};
+    if (::fstat(fd_, &st) == 0 && S_ISREG(st.st_mode)) size_ = static_cast<uint64_t>(st.st_size);
+  }
+  ~FileSource() override { ::close(fd_); }
+  size_t read(void* dst, size_t n) override {
+    size_t got = 0;
+    char* out = static_cast<char*>(dst);
+    while (got < n) {
+      size_t r = read_some(fd_, out + got, n - got, path_);
+      if (r == 0) break;
+      got += r;
+    }
+    return got;
+  }
+  const std::string& name() const override { return path_; }
+  std::optional<uint64_t> size() const override { return size_; }
+
+ private:
+  std::string path_;
+  int fd_;
+  std::optional<uint64_t> size_;
+};
+
+class MemorySource final : public ByteSource {
+ public:
+  MemorySource(const void* data, size_t n, std::string name)
+      : data_(static_cast<const char*>(data)), size_(n), name_(std::move(name)) {}
+  size_t read(void* dst, size_t n) override {
+    size_t k = std::min(n, size_ - pos_);
+    if (k) std::memcpy(dst, data_ + pos_, k);
+    pos_ += k;
+    return k;
+  }
+  const std::string& name() const override { return name_; }
+  std::optional<uint64_t> size() const override { return size_; }
+
+ private:
+  const char* data_;
+  size_t size_;
+  size_t pos_ = 0;
+  std::string name_;
+};
+
+}  // namespace
+
+void arm_fault(Op op, uint64_t nth, int err, bool persistent) {
+  FaultState& s = faults();
+  std::lock_guard lock(s.mutex);
+  s.env_loaded = true;  // an explicit arm replaces whatever the environment said
+  s.counts = {};
+  s.nth = {};
+  const int k = static_cast<int>(op);
+  s.nth[k] = nth;
+  s.err[k] = err;
+  s.persistent[k] = persistent;
+}
+
+void disarm_faults() {
+  FaultState& s = faults();
+  std::lock_guard lock(s.mutex);
+  s.env_loaded = true;
+  s.counts = {};
+  s.nth = {};
+}
+
+uint64_t op_count(Op op) {
+  FaultState& s = faults();
+  std::lock_guard lock(s.mutex);
+  return s.counts[static_cast<int>(op)];
+}
+
+int open_for_read(const std::string& path) {
+  if (int e = fault_check(Op::Open)) throw IoError("open", path, e);
+  int fd;
+  do {
+    fd = ::open(path.c_str(), O_RDONLY | O_CLOEXEC);
+  } while (fd < 0 && errno == EINTR);
+  if (fd < 0) throw IoError("open", path, errno);
+  struct stat st{};
+  if (::fstat(fd, &st) == 0 && S_ISDIR(st.st_mode)) {
+    ::close(fd);
+    throw Error("cannot read '" + path + "': it is a directory, expected a file");
+  }
+  return fd;
+}
+
+void close_fd(int fd) {
+  if (fd >= 0) ::close(fd);
+}
+
+size_t read_some(int fd, void* dst, size_t n, const std::string& path) {
+  if (int e = fault_check(Op::Read)) throw IoError("read", path, e);
+  for (;;) {
+    ssize_t r = ::read(fd, dst, n);
+    if (r >= 0) return static_cast<size_t>(r);
+    if (errno != EINTR) throw IoError("read", path, errno);
+  }
+}
+
+void write_all(int fd, const void* src, size_t n, const std::string& path) {
+  const char* p = static_cast<const char*>(src);
+  while (n > 0) {
+    if (int e = fault_check(Op::Write)) throw IoError("write", path, e);
+    ssize_t w = ::write(fd, p, n);
+    if (w < 0) {
+      if (errno == EINTR) continue;
+      throw IoError("write", path, errno);
+    }
+    if (w == 0) throw IoError("write", path, ENOSPC);
+    p += w;
+    n -= static_cast<size_t>(w);
+  }
+}
+
+void pwrite_all(int fd, const void* src, size_t n, uint64_t offset, const std::string& path) {
+  const char* p = static_cast<const char*>(src);
+  while (n > 0) {
+    if (int e = fault_check(Op::Write)) throw IoError("write", path, e);
+    ssize_t w = ::pwrite(fd, p, n, static_cast<off_t>(offset));
+    if (w < 0) {
+      if (errno == EINTR) continue;
+      throw IoError("write", path, errno);
+    }
+    if (w == 0) throw IoError("write", path, ENOSPC);
+    p += w;
+    n -= static_cast<size_t>(w);
+    offset += static_cast<uint64_t>(w);
+  }
+}
+
+void pread_all(int fd, void* dst, size_t n, uint64_t offset, const std::string& path) {
+  char* p = static_cast<char*>(dst);
+  while (n > 0) {
+    if (int e = fault_check(Op::Read)) throw IoError("read", path, e);
+    ssize_t r = ::pread(fd, p, n, static_cast<off_t>(offset));
+    if (r < 0) {
+      if (errno == EINTR) continue;
+      throw IoError("read", path, errno);
+    }
+    if (r == 0) throw Error("unexpected end of file in '" + path + "' at byte offset " +
+                            std::to_string(offset));
+    p += r;
+    n -= static_cast<size_t>(r);
+    offset += static_cast<uint64_t>(r);
+  }
+}
+
+void fsync_fd(int fd, const std::string& path) {
+  // fsync errors are final (never retried): the page cache may already have dropped the data.
+  if (int e = fault_check(Op::Fsync)) throw IoError("fsync", path, e);
+  if (::fsync(fd) != 0) throw IoError("fsync", path, errno);
+}
+
+void fsync_dir(const std::string& dir) {
+  int fd = ::open(dir.empty() ? "." : dir.c_str(), O_RDONLY | O_DIRECTORY | O_CLOEXEC);
+  if (fd < 0) throw IoError("open directory", dir, errno);
+  int rc = ::fsync(fd);
+  int e = errno;
+  ::close(fd);
+  if (rc != 0 && e != EINVAL) throw IoError("fsync directory", dir, e);
+}
+
+void rename_file(const std::string& from, const std::string& to) {
+  if (int e = fault_check(Op::Rename)) throw IoError("rename to '" + to + "'", from, e);
+  if (::rename(from.c_str(), to.c_str()) != 0)
+    throw IoError("rename to '" + to + "'", from, errno);
+}
+
+uint64_t file_size(const std::string& path) {
+  struct stat st{};
+  if (::stat(path.c_str(), &st) != 0) throw IoError("stat", path, errno);
+  return static_cast<uint64_t>(st.st_size);
+}
+
+void make_dirs(const std::string& dir) {
+  std::error_code ec;
+  std::filesystem::create_directories(dir, ec);
+  if (ec) throw IoError("create directory", dir, ec.value());
+}
+
+AtomicFile::AtomicFile(std::string final_path, size_t buffer_bytes)
+    : final_path_(std::move(final_path)), buffer_(buffer_bytes) {
+  temp_path_ = final_path_ + ".tmp." + std::to_string(::getpid());
+  if (int e = fault_check(Op::Open)) throw IoError("create", temp_path_, e);
+  do {
+    fd_ = ::open(temp_path_.c_str(), O_WRONLY | O_CREAT | O_TRUNC | O_CLOEXEC, 0644);
+  } while (fd_ < 0 && errno == EINTR);
+  if (fd_ < 0) throw IoError("create", temp_path_, errno);
+}
+
+AtomicFile::~AtomicFile() {
+  if (fd_ >= 0) ::close(fd_);
+  if (!committed_) ::unlink(temp_path_.c_str());
+}
+
+void AtomicFile::flush() {
+  if (buffered_ == 0) return;
+  write_all(fd_, buffer_.data(), buffered_, temp_path_);
+  buffered_ = 0;
+}
+
+void AtomicFile::write(const void* data, size_t n) {
+  const char* p = static_cast<const char*>(data);
+  if (n >= buffer_.size()) {
+    flush();
+    write_all(fd_, p, n, temp_path_);
+  } else {
+    if (buffered_ + n > buffer_.size()) flush();
+    std::memcpy(buffer_.data() + buffered_, p, n);
+    buffered_ += n;
+  }
+  size_ += n;
+}
+
+void AtomicFile::pwrite(const void* data, size_t n, uint64_t offset) {
+  flush();
+  pwrite_all(fd_, data, n, offset, temp_path_);
+  if (offset + n > size_) size_ = offset + n;
+  // Keep the append position at the end of the file.
+  if (::lseek(fd_, static_cast<off_t>(size_), SEEK_SET) < 0) throw IoError("seek", temp_path_, errno);
+}
+
+void AtomicFile::commit() {
+  if (committed_) return;
+  flush();
+  fsync_fd(fd_, temp_path_);
+  if (::close(fd_) != 0) {
+    fd_ = -1;
+    throw IoError("close", temp_path_, errno);
+  }
+  fd_ = -1;
+  rename_file(temp_path_, final_path_);
+  committed_ = true;
+  std::string dir = std::filesystem::path(final_path_).parent_path().string();
+  fsync_dir(dir.empty() ? "." : dir);
+}
+
+std::unique_ptr<ByteSource> open_file_source(const std::string& path) {
+  return std::make_unique<FileSource>(path);
+}
+
+std::unique_ptr<ByteSource> memory_source(const void* data, size_t n, std::string name) {
+  return std::make_unique<MemorySource>(data, n, std::move(name));
+}
+
+}  // namespace specstream::fileio
