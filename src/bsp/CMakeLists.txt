@@ -1,0 +1,1 @@
+specstream_add_module(bsp SOURCES bsp_tree.cpp DEPENDS core geom)

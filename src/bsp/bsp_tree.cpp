@@ -1,0 +1,155 @@
+// Breadth-first longest-axis median BSP build (see bsp_tree.hpp).
+//
+// Points are copied once into a compact work array of (position, index) items so that the
+// median selection (nth_element) and the box scans run over contiguous memory instead of
+// chasing indices into the 48-byte point records. Each level's nodes are split in parallel;
+// children are then numbered serially in frontier order, so numbering never depends on how
+// the work was scheduled.
+#include "specstream/bsp/bsp_tree.hpp"
+
+#include <tbb/blocked_range.h>
+#include <tbb/parallel_for.h>
+#include <tbb/parallel_reduce.h>
+
+#include <algorithm>
+
+namespace specstream::bsp {
+namespace {
+
+struct Item {
+  double p[3];
+  uint32_t idx;
+};
+
+Box3 box_of(const Item* b, const Item* e) {
+  Box3 box;
+  for (const Item* it = b; it != e; ++it) box.add(it->p);
+  return box;
+}
+
+struct SplitResult {
+  bool split = false;
+  int axis = -1;
+  double split_value = 0;
+  Box3 left_box, right_box;
+};
+
+}  // namespace
+
+BspTree build_bsp(std::span<const Point> points, uint32_t leaf_size) {
+  BspParams p;
+  p.leaf_size = leaf_size;
+  return build_bsp(points, p, {});
+}
+
+BspTree build_bsp(std::span<const Point> points, const BspParams& params,
+                  const LeafTest& accept_leaf) {
+  BspTree tree;
+  const size_t n = points.size();
+  if (n == 0) return tree;
+  const uint32_t leaf_size = std::max<uint32_t>(1, params.leaf_size);
+
+  std::vector<Item> items(n);
+  tree.order.resize(n);
+  tbb::parallel_for(tbb::blocked_range<size_t>(0, n, 1 << 14), [&](const auto& r) {
+    for (size_t i = r.begin(); i != r.end(); ++i) {
+      items[i] = Item{{points[i].p[0], points[i].p[1], points[i].p[2]}, uint32_t(i)};
+    }
+  });
+  // Min/max are exact, so the parallel reduction is deterministic.
+  const Box3 root_box = tbb::parallel_reduce(
+      tbb::blocked_range<size_t>(0, n, 1 << 14), Box3{},
+      [&](const auto& r, Box3 b) {
+        for (size_t i = r.begin(); i != r.end(); ++i) b.add(items[i].p);
+        return b;
+      },
+      [](Box3 a, const Box3& b) {
+        a.add(b);
+        return a;
+      });
+
+  BspNode root;
+  root.box = root_box;
+  root.begin = 0;
+  root.end = uint32_t(n);
+  tree.nodes.push_back(root);
+
+  std::vector<uint32_t> frontier{0}, next_frontier;
+  std::vector<SplitResult> results;
+  while (!frontier.empty()) {
+    results.assign(frontier.size(), SplitResult{});
+    tbb::parallel_for(tbb::blocked_range<size_t>(0, frontier.size(), 1), [&](const auto& r) {
+      for (size_t f = r.begin(); f != r.end(); ++f) {
+        const BspNode& node = tree.nodes[frontier[f]];
+        const uint32_t count = node.count();
+        if (count <= 1 || node.depth >= params.max_depth) continue;
+        if (count <= leaf_size) {
+          if (!accept_leaf) continue;
+          for (uint32_t i = node.begin; i < node.end; ++i) tree.order[i] = items[i].idx;
+          if (accept_leaf(std::span<const uint32_t>(tree.order.data() + node.begin, count),
+                          node.box))
+            continue;
+        }
+        // Coincident points have zero extent on every axis; the (coordinate, index) order
+        // still splits them in half, so they cannot recurse beyond log2(count) levels.
+        const int axis = node.box.longest_axis();
+        Item* b = items.data() + node.begin;
+        Item* e = items.data() + node.end;
+        Item* mid = b + count / 2;
+        std::nth_element(b, mid, e, [axis](const Item& x, const Item& y) {
+          return x.p[axis] < y.p[axis] || (x.p[axis] == y.p[axis] && x.idx < y.idx);
+        });
+        SplitResult& res = results[f];
+        res.split = true;
+        res.axis = axis;
+        res.left_box = box_of(b, mid);
+        res.right_box = box_of(mid, e);
+        res.split_value = 0.5 * (res.left_box.hi[axis] + res.right_box.lo[axis]);
+      }
+    });
+    next_frontier.clear();
+    for (size_t f = 0; f < frontier.size(); ++f) {
+      const SplitResult& res = results[f];
+      if (!res.split) continue;
+      const uint32_t id = frontier[f];
+      const uint32_t begin = tree.nodes[id].begin, end = tree.nodes[id].end;
+      const uint32_t mid = begin + (end - begin) / 2;
+      const uint32_t depth = tree.nodes[id].depth + 1;
+      BspNode l, r;
+      l.box = res.left_box;
+      l.begin = begin;
+      l.end = mid;
+      l.parent = int32_t(id);
+      l.depth = depth;
+      r.box = res.right_box;
+      r.begin = mid;
+      r.end = end;
+      r.parent = int32_t(id);
+      r.depth = depth;
+      const auto li = int32_t(tree.nodes.size());
+      tree.nodes.push_back(l);
+      tree.nodes.push_back(r);
+      BspNode& node = tree.nodes[id];
+      node.axis = res.axis;
+      node.split = res.split_value;
+      node.left = li;
+      node.right = li + 1;
+      next_frontier.push_back(uint32_t(li));
+      next_frontier.push_back(uint32_t(li + 1));
+      tree.max_depth = std::max(tree.max_depth, depth);
+    }
+    frontier.swap(next_frontier);
+  }
+
+  tbb::parallel_for(tbb::blocked_range<size_t>(0, n, 1 << 14), [&](const auto& r) {
+    for (size_t i = r.begin(); i != r.end(); ++i) tree.order[i] = items[i].idx;
+  });
+  for (uint32_t id = 0; id < tree.nodes.size(); ++id)
+    if (tree.nodes[id].is_leaf()) tree.leaves.push_back(id);
+  std::sort(tree.leaves.begin(), tree.leaves.end(), [&](uint32_t a, uint32_t b) {
+    return tree.nodes[a].begin < tree.nodes[b].begin;
+  });
+  return tree;
+}
+
+}  // namespace specstream::bsp

@@ -1,0 +1,1 @@
+specstream_add_module(geom SOURCES miniball.cpp DEPENDS core)
