@@ -1,0 +1,1 @@
+specstream_add_test(test_sda SOURCES sda_test.cpp LINK specstream_sda)
