@@ -53,6 +53,10 @@ std::unique_ptr<PointReader> open_point_reader(std::unique_ptr<fileio::ByteSourc
                                                const std::string& format_hint,
                                                const ReadOptions& options = {});
 
+// The format named by a path's extension, lower case: "ply", "xyz", "pts", "txt", "csv", "off",
+// or "" when the extension is none of these.
+std::string format_from_extension(const std::string& path);
+
 struct WriteOptions {
   bool ascii = false;       // PLY: ascii instead of binary little-endian
   uint32_t attributes = 0;  // which optional fields to write (normals, colour, intensity)

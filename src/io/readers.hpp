@@ -1,0 +1,41 @@
+// Internal: the format readers and the checks every reader applies to a decoded point.
+#pragma once
+
+#include <cmath>
+#include <memory>
+#include <string>
+
+#include "io/input_buffer.hpp"
+#include "specstream/io/point_stream.hpp"
+
+namespace specstream::io::detail {
+
+std::unique_ptr<PointReader> make_ply_reader(std::unique_ptr<InputBuffer> in,
+                                             const ReadOptions& options);
+// `pts`: the file came as .pts (only changes CloudInfo::format).
+std::unique_ptr<PointReader> make_xyz_reader(std::unique_ptr<InputBuffer> in,
+                                             const ReadOptions& options, bool pts);
+std::unique_ptr<PointReader> make_off_reader(std::unique_ptr<InputBuffer> in,
+                                             const ReadOptions& options);
+
+enum class Invalid { None, Position, Normal };
+
+// Applies the NaN/normal policy to one decoded point: a non-finite position or (when the cloud
+// has normals) an unusable normal makes it invalid; a usable normal is scaled to unit length.
+// Normals already unit within float precision are left untouched so round trips stay exact.
+inline Invalid check_point(Point& q, bool has_normals) {
+  if (!finite_position(q)) return Invalid::Position;
+  if (has_normals) {
+    if (!usable_normal(q.n)) return Invalid::Normal;
+    const double l2 = double(q.n[0]) * q.n[0] + double(q.n[1]) * q.n[1] + double(q.n[2]) * q.n[2];
+    if (std::fabs(l2 - 1.0) > 1e-6) {
+      const double inv = 1.0 / std::sqrt(l2);
+      for (float& c : q.n) c = static_cast<float>(c * inv);
+    }
+  }
+  return Invalid::None;
+}
+
+std::string describe_invalid(const Point& q, Invalid why);
+
+}  // namespace specstream::io::detail
