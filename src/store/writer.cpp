@@ -1,0 +1,296 @@
+// StoreWriter: fills batches of chunks, compresses a full batch in parallel in the background
+// while the caller fills the next one, and appends the compressed chunks to points.bin in
+// chunk order. Every chunk is encoded and compressed independently of the others, so the
+// bytes do not depend on the batch size or the thread count.
+#include <lz4.h>
+#include <tbb/parallel_for.h>
+#include <tbb/task_arena.h>
+#include <tbb/task_group.h>
+#include <unistd.h>
+
+#include <algorithm>
+#include <cstring>
+#include <filesystem>
+
+#include "specstream/core/checksum.hpp"
+#include "specstream/core/error.hpp"
+#include "specstream/core/file_io.hpp"
+#include "specstream/store/store.hpp"
+#include "store/format.hpp"
+
+namespace specstream::store {
+
+namespace fs = std::filesystem;
+
+namespace {
+
+struct Slot {
+  std::vector<Point> points;  // capacity chunk_points, reused
+  std::vector<uint8_t> raw, compressed;
+  ChunkInfo info;
+};
+
+struct Batch {
+  std::vector<Slot> slots;
+  size_t used = 0;  // slots completely filled (the slot at `used` may be partly filled)
+};
+
+// Refuses anything at `dir` that is not a store we may replace (or an empty directory).
+void check_target(const std::string& dir, bool replace) {
+  std::error_code ec;
+  const fs::file_status st = fs::symlink_status(dir, ec);
+  if (!fs::exists(st)) return;
+  if (!fs::is_directory(st))
+    throw Error("cannot create store '" + dir + "': a file of that name exists");
+  if (is_store(dir)) {
+    if (!replace)
+      throw Error("store '" + dir + "' already exists (use --force to replace it)");
+    return;
+  }
+  if (!fs::is_empty(dir, ec))
+    throw Error("refusing to write a store into '" + dir +
+                "': it is an existing directory that is not a specstream store");
+}
+
+}  // namespace
+
+struct StoreWriter::Impl {
+  std::string dir, temp_dir;
+  uint32_t attributes;
+  WriterOptions options;
+  std::unique_ptr<fileio::AtomicFile> points_file;
+  Batch batches[2];
+  int current = 0;
+  tbb::task_group tasks;
+  bool in_flight = false;
+  bool committed = false;
+  bool failed = false;
+  uint64_t appended = 0;
+  // Owned by the (single) background batch task while one is in flight.
+  std::vector<ChunkInfo> chunks;
+  uint64_t store_id = 0;
+  bool have_id = false;
+  uint64_t raw_total = 0, compressed_total = 0;
+  Box3 bounds;
+
+  void process(Batch& b) {
+    const size_t n = b.used;
+    const bool shuffle = options.shuffle;
+    tbb::parallel_for(size_t(0), n, [&](size_t s) {
+      Slot& slot = b.slots[s];
+      format::encode_raw(slot.points.data(), static_cast<uint32_t>(slot.points.size()),
+                         attributes, shuffle, slot.info, slot.raw);
+      const int bound = LZ4_compressBound(static_cast<int>(slot.raw.size()));
+      if (slot.compressed.size() < size_t(bound)) slot.compressed.resize(size_t(bound));
+      const int c = LZ4_compress_default(reinterpret_cast<const char*>(slot.raw.data()),
+                                         reinterpret_cast<char*>(slot.compressed.data()),
+                                         static_cast<int>(slot.raw.size()), bound);
+      if (c <= 0) throw Error("LZ4 compression failed for a chunk of store '" + dir + "'");
+      slot.info.compressed_size = static_cast<uint32_t>(c);
+    });
+    if (!have_id) {
+      store_id = options.store_id;
+      if (store_id == 0) store_id = derive_id(n ? b.slots[0].raw.data() : nullptr,
+                                              n ? b.slots[0].raw.size() : 0);
+      have_id = true;
+    }
+    for (size_t s = 0; s < n; ++s) {
+      Slot& slot = b.slots[s];
+      ChunkInfo& info = slot.info;
+      info.id = chunks.size();
+      info.offset = format::kPointsHeaderBytes + compressed_total;
+      info.first_point = chunks.empty() ? 0 : chunks.back().first_point + chunks.back().point_count;
+      info.checksum =
+          xxh64(slot.compressed.data(), info.compressed_size, chunk_seed(store_id, info.id));
+      points_file->write(slot.compressed.data(), info.compressed_size);
+      compressed_total += info.compressed_size;
+      raw_total += info.raw_size;
+      bounds.add(info.bounds);
+      chunks.push_back(info);
+    }
+  }
+
+  uint64_t derive_id(const uint8_t* raw, size_t n) const {
+    const uint64_t seed = uint64_t(attributes) | uint64_t(options.shuffle) << 8 |
+                          uint64_t(options.chunk_points) << 32;
+    uint64_t id = xxh64(raw, n, seed);
+    return id == 0 ? 1 : id;
+  }
+
+  void wait() {
+    if (!in_flight) return;
+    in_flight = false;
+    tasks.wait();  // rethrows the background task's exception
+  }
+
+  // Hands the current batch to the background and switches to the other one.
+  void submit() {
+    wait();
+    Batch& b = batches[current];
+    tasks.run([this, &b] { process(b); });
+    in_flight = true;
+    current ^= 1;
+    Batch& next = batches[current];
+    next.used = 0;
+    next.slots[0].points.clear();
+  }
+};
+
+StoreWriter::StoreWriter(std::string dir, uint32_t attributes, const WriterOptions& options)
+    : impl_(std::make_unique<Impl>()) {
+  Impl& m = *impl_;
+  if (dir.empty()) throw UsageError("the store directory name is empty");
+  while (dir.size() > 1 && dir.back() == '/') dir.pop_back();
+  if (options.chunk_points == 0 || options.chunk_points > kMaxChunkPoints)
+    throw UsageError("chunk size must be 1.." + std::to_string(kMaxChunkPoints) + " points, not " +
+                     std::to_string(options.chunk_points));
+  if (attributes & ~format::kKnownAttributes)
+    throw UsageError("unknown attribute bits for a store");
+  check_target(dir, options.replace_existing);
+  m.dir = dir;
+  m.attributes = attributes;
+  m.options = options;
+  m.temp_dir = dir + ".tmp." + std::to_string(::getpid());
+  std::error_code ec;
+  fs::remove_all(m.temp_dir, ec);  // a leftover of a killed process that had our pid
+  fileio::make_dirs(m.temp_dir);
+  try {
+    m.points_file = std::make_unique<fileio::AtomicFile>(
+        (fs::path(m.temp_dir) / kPointsName).string(), size_t(4) << 20);
+    uint8_t header[format::kPointsHeaderBytes] = {};  // patched at commit
+    m.points_file->write(header, sizeof header);
+    size_t batch = options.batch_chunks;
+    if (batch == 0) batch = 2 * size_t(std::max(1, tbb::this_task_arena::max_concurrency()));
+    for (Batch& b : m.batches) {
+      b.slots.resize(batch);
+      for (Slot& s : b.slots) s.points.reserve(options.chunk_points);
+    }
+  } catch (...) {
+    m.points_file.reset();
+    fs::remove_all(m.temp_dir, ec);
+    throw;
+  }
+}
+
+StoreWriter::~StoreWriter() {
+  Impl& m = *impl_;
+  try {
+    m.wait();
+  } catch (...) {
+  }
+  if (!m.committed) {
+    m.points_file.reset();  // removes its temporary
+    std::error_code ec;
+    fs::remove_all(m.temp_dir, ec);
+  }
+}
+
+void StoreWriter::append(const Point* points, size_t n) {
+  Impl& m = *impl_;
+  if (m.committed) throw Error("store '" + m.dir + "': append after commit");
+  if (m.failed) throw Error("store '" + m.dir + "': append after a failed write");
+  const size_t cap = m.options.chunk_points;
+  size_t i = 0;
+  while (i < n) {
+    Batch& b = m.batches[m.current];
+    Slot& slot = b.slots[b.used];
+    const size_t take = std::min(n - i, cap - slot.points.size());
+    for (size_t j = 0; j < take; ++j) {
+      if (!finite_position(points[i + j])) {
+        m.failed = true;
+        throw Error("store '" + m.dir + "': point " + std::to_string(m.appended + j) +
+                    " has a non-finite position");
+      }
+    }
+    slot.points.insert(slot.points.end(), points + i, points + i + take);
+    i += take;
+    m.appended += take;
+    if (slot.points.size() == cap) {
+      ++b.used;
+      try {
+        if (b.used == b.slots.size())
+          m.submit();
+        else
+          b.slots[b.used].points.clear();
+      } catch (...) {
+        m.failed = true;
+        throw;
+      }
+    }
+  }
+}
+
+WriteSummary StoreWriter::commit() {
+  Impl& m = *impl_;
+  if (m.committed) throw Error("store '" + m.dir + "' is already committed");
+  if (m.failed) throw Error("store '" + m.dir + "': cannot commit after a failed write");
+  try {
+    Batch& b = m.batches[m.current];
+    if (b.used < b.slots.size() && !b.slots[b.used].points.empty()) ++b.used;
+    if (b.used > 0) m.submit();
+    m.wait();
+    if (!m.have_id) {  // empty store
+      m.store_id = m.options.store_id ? m.options.store_id : m.derive_id(nullptr, 0);
+      m.have_id = true;
+    }
+    uint8_t header[format::kPointsHeaderBytes];
+    format::write_points_header(header, m.store_id);
+    m.points_file->pwrite(header, sizeof header, 0);
+    const uint64_t points_size = m.points_file->size();
+    m.points_file->commit();
+
+    format::Manifest man;
+    man.store_id = m.store_id;
+    man.point_count = m.appended;
+    man.attributes = m.attributes;
+    man.flags = m.options.shuffle ? format::kFlagShuffle : 0;
+    man.chunk_points = m.options.chunk_points;
+    man.bounds = m.bounds;
+    man.points_file_size = points_size;
+    man.raw_total = m.raw_total;
+    man.chunks = m.chunks;
+    const std::vector<uint8_t> bytes = format::serialize_manifest(man);
+    fileio::AtomicFile manifest((fs::path(m.temp_dir) / kManifestName).string());
+    manifest.write(bytes.data(), bytes.size());
+    manifest.commit();
+
+    // Publish the directory. A replaced store is first moved aside, and moved back if the
+    // second rename fails, so the final name never holds a partial store.
+    check_target(m.dir, m.options.replace_existing);
+    std::error_code ec;
+    if (fs::exists(m.dir, ec) && is_store(m.dir)) {
+      const std::string old = m.dir + ".old." + std::to_string(::getpid());
+      fs::remove_all(old, ec);
+      fileio::rename_file(m.dir, old);
+      try {
+        fileio::rename_file(m.temp_dir, m.dir);
+      } catch (...) {
+        ::rename(old.c_str(), m.dir.c_str());
+        throw;
+      }
+      fs::remove_all(old, ec);
+    } else {
+      fileio::rename_file(m.temp_dir, m.dir);
+    }
+    m.committed = true;
+    const std::string parent = fs::path(m.dir).parent_path().string();
+    fileio::fsync_dir(parent.empty() ? "." : parent);
+
+    WriteSummary s;
+    s.points = m.appended;
+    s.chunks = m.chunks.size();
+    s.raw_bytes = m.raw_total;
+    s.compressed_bytes = m.compressed_total;
+    s.file_bytes = points_size + bytes.size();
+    return s;
+  } catch (...) {
+    m.failed = true;
+    throw;
+  }
+}
+
+uint64_t StoreWriter::count() const { return impl_->appended; }
+const std::string& StoreWriter::dir() const { return impl_->dir; }
+const std::string& StoreWriter::temp_dir() const { return impl_->temp_dir; }
+
+}  // namespace specstream::store
