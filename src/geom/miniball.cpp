@@ -6,6 +6,7 @@
 // index arrays so that moves are O(1) and nothing is allocated per point.
 #include "specstream/geom/miniball.hpp"
 
+#include <Eigen/Geometry>
 #include <algorithm>
 #include <cmath>
 

@@ -1,0 +1,27 @@
+// Internal pieces of the layout build shared between its source files.
+#pragma once
+
+#include <Eigen/Core>
+#include <span>
+#include <vector>
+
+#include "specstream/layout/layout.hpp"
+
+namespace specstream::layout::detail {
+
+struct MergeInput {
+  std::span<const Eigen::Vector3d> normals_in_order;  // normals permuted into bsp.order
+  std::span<const Eigen::Vector3d> positions_in_order;
+  std::span<const LeafPatch> leaves;
+  std::span<const uint32_t> nb_offsets, nb;  // leaf graph (CSR)
+};
+
+struct MergeStats {
+  uint32_t merges = 0, rejected = 0;
+};
+
+// Returns, per leaf, the id of the patch (= smallest leaf id in it) it ends up in.
+std::vector<uint32_t> merge_patches(const MergeInput& in, const LayoutParams& params,
+                                    MergeStats& stats);
+
+}  // namespace specstream::layout::detail
