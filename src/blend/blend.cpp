@@ -1,0 +1,190 @@
+#include "specstream/blend/blend.hpp"
+
+#include <algorithm>
+#include <cmath>
+
+namespace specstream::blend {
+namespace {
+
+// Gaussian kernel truncated at 3 sigma, normalised to sum 1.
+void make_kernel(double sigma_cells, std::vector<float>& k) {
+  const int r = std::max(1, static_cast<int>(std::ceil(3 * sigma_cells)));
+  k.resize(2 * r + 1);
+  double sum = 0;
+  for (int i = -r; i <= r; ++i) {
+    double v = sigma_cells > 1e-6 ? std::exp(-0.5 * (i * i) / (sigma_cells * sigma_cells))
+                                  : (i == 0 ? 1.0 : 0.0);
+    k[i + r] = static_cast<float>(v);
+    sum += v;
+  }
+  for (auto& v : k) v = static_cast<float>(v / sum);
+}
+
+// Smooth 0 -> 1 ramp (C1) on t in [0, 1].
+inline double smoothstep(double t) {
+  t = std::clamp(t, 0.0, 1.0);
+  return t * t * (3 - 2 * t);
+}
+
+// One patch's surface point and weight at the parameter values of world point q.
+struct Contribution {
+  Eigen::Vector3d position;
+  Eigen::Vector3d normal;
+  double weight;
+};
+
+inline Contribution evaluate(const PatchSurface& s, const Eigen::Vector3d& q) {
+  const Eigen::Vector3d uvh = s.frame.to_local(q);
+  double dhdu = 0, dhdv = 0;
+  const double h = s.height.sample(uvh.x(), uvh.y(), &dhdu, &dhdv);
+  Contribution c;
+  c.position = s.frame.to_world(uvh.x(), uvh.y(), h);
+  c.normal = s.frame.normal_to_world(dhdu, dhdv);
+  c.weight = s.extended.contains(uvh.x(), uvh.y()) ? std::max(0.0, s.weight.sample(uvh.x(), uvh.y()))
+                                                    : 0.0;
+  return c;
+}
+
+// Blended position at home parameters (u, v) (no normal), for the tangent-plane refit.
+Eigen::Vector3d blended_position_at(const PatchSurface& home,
+                                    std::span<const PatchSurface* const> others, double u,
+                                    double v) {
+  const double h = home.height.sample(u, v);
+  const Eigen::Vector3d q_home = home.frame.to_world(u, v, h);
+  double w_home = std::max(1e-6, home.weight.sample(u, v));
+  Eigen::Vector3d sum = w_home * q_home;
+  double wsum = w_home;
+  for (const PatchSurface* o : others) {
+    Contribution c = evaluate(*o, q_home);
+    if (c.weight <= 0) continue;
+    sum += c.weight * c.position;
+    wsum += c.weight;
+  }
+  return sum / wsum;
+}
+
+}  // namespace
+
+void BlendWeightBuilder::build(std::span<const Eigen::Vector2d> interior_uv,
+                               const sda::Rect2& interior, const sda::Rect2& extended,
+                               double overlap, double spacing, sda::GridSize min_size,
+                               sda::HeightGrid& weight) {
+  // Overlap width on each side; the grid resolves it with at least four cells.
+  const double wu = std::max(overlap * interior.width(), 1e-12);
+  const double wv = std::max(overlap * interior.height(), 1e-12);
+  sda::GridSize size = min_size;
+  size.nu = std::clamp(std::max(size.nu, static_cast<int>(std::ceil(extended.width() / (wu / 4)))),
+                       2, 256);
+  size.nv = std::clamp(std::max(size.nv, static_cast<int>(std::ceil(extended.height() / (wv / 4)))),
+                       2, 256);
+  weight.set_geometry(extended, size);
+  const int nu = weight.nu, nv = weight.nv;
+  mask_.assign(size_t(nu) * nv, 0.f);
+  // Indicator of the patch's own region: every cell within one point spacing of an interior
+  // sample (so the gaps between samples are filled, but the region keeps the patch's shape).
+  const int ru = std::max(0, static_cast<int>(std::floor(spacing / weight.du)));
+  const int rv = std::max(0, static_cast<int>(std::floor(spacing / weight.dv)));
+  for (const Eigen::Vector2d& p : interior_uv) {
+    const int ci = static_cast<int>(std::floor((p.x() - weight.u0) / weight.du));
+    const int cj = static_cast<int>(std::floor((p.y() - weight.v0) / weight.dv));
+    for (int j = std::max(0, cj - rv); j <= std::min(nv - 1, cj + rv); ++j)
+      for (int i = std::max(0, ci - ru); i <= std::min(nu - 1, ci + ru); ++i)
+        mask_[size_t(j) * nu + i] = 1.f;
+  }
+  // Separable Gaussian with sigma = half the overlap width: the weight is ~1/2 at the interior
+  // border and has decayed to ~2% at the rim, where the taper takes it to exactly zero.
+  make_kernel(0.5 * wu / weight.du, kernel_u_);
+  make_kernel(0.5 * wv / weight.dv, kernel_v_);
+  const int ku = static_cast<int>(kernel_u_.size() / 2), kv = static_cast<int>(kernel_v_.size() / 2);
+  tmp_.assign(mask_.size(), 0.f);
+  for (int j = 0; j < nv; ++j)
+    for (int i = 0; i < nu; ++i) {
+      double s = 0;
+      for (int t = -ku; t <= ku; ++t) {
+        const int ii = i + t;
+        if (ii >= 0 && ii < nu) s += kernel_u_[t + ku] * mask_[size_t(j) * nu + ii];
+      }
+      tmp_[size_t(j) * nu + i] = static_cast<float>(s);
+    }
+  for (int j = 0; j < nv; ++j)
+    for (int i = 0; i < nu; ++i) {
+      double s = 0;
+      for (int t = -kv; t <= kv; ++t) {
+        const int jj = j + t;
+        if (jj >= 0 && jj < nv) s += kernel_v_[t + kv] * tmp_[size_t(jj) * nu + i];
+      }
+      // Taper: zero at the rim of the extended box, one from half the overlap inwards.
+      const double du_rim = std::min(weight.node_u(i) - extended.u0, extended.u1 - weight.node_u(i));
+      const double dv_rim = std::min(weight.node_v(j) - extended.v0, extended.v1 - weight.node_v(j));
+      const double taper = smoothstep(du_rim / (0.5 * wu)) * smoothstep(dv_rim / (0.5 * wv));
+      weight.at(i, j) = static_cast<float>(s * taper);
+    }
+}
+
+BlendedPoint blend_point(const Eigen::Vector3d& x, const PatchSurface& home,
+                         std::span<const PatchSurface* const> others, const BlendParams& params) {
+  const Eigen::Vector3d uvh = home.frame.to_local(x);
+  const double u = uvh.x(), v = uvh.y();
+  double dhdu = 0, dhdv = 0;
+  const double h = home.height.sample(u, v, &dhdu, &dhdv);
+  const Eigen::Vector3d q_home = home.frame.to_world(u, v, h);
+  const Eigen::Vector3d n_home = home.frame.normal_to_world(dhdu, dhdv);
+  // The home patch always contributes (its weight floored so an interior point is never lost).
+  const double w_home = std::max(1e-6, home.weight.sample(u, v));
+
+  BlendedPoint out;
+  Eigen::Vector3d psum = w_home * q_home;
+  Eigen::Vector3d nsum = w_home * n_home;
+  double wsum = w_home;
+  // Contributions are few (a handful of neighbours); keep them on the stack.
+  constexpr int kMax = 32;
+  Eigen::Vector3d normals[kMax];
+  double weights[kMax];
+  int count = 0;
+  normals[count] = n_home;
+  weights[count++] = w_home;
+  for (const PatchSurface* o : others) {
+    // The paper's parameter mapping: the home surface point is projected onto the other
+    // patch's base plane and that patch is sampled there.
+    Contribution c = evaluate(*o, q_home);
+    if (c.weight <= 0) continue;
+    if (c.normal.dot(n_home) < 0) c.normal = -c.normal;
+    psum += c.weight * c.position;
+    nsum += c.weight * c.normal;
+    wsum += c.weight;
+    if (count < kMax) {
+      normals[count] = c.normal;
+      weights[count++] = c.weight;
+    }
+  }
+  out.patches = count;
+  out.position = psum / wsum;
+  out.normal = nsum.normalized();
+
+  // Conservative check: a blended point far from the home surface, or normals that disagree
+  // among the patches carrying real weight, mean the blend bent the surface there.
+  bool refit = (out.position - q_home).norm() > params.refit_distance * home.spacing;
+  const double cos_limit = std::cos(params.refit_angle_degrees * M_PI / 180.0);
+  for (int k = 0; k < count && !refit; ++k)
+    if (weights[k] > 0.05 * wsum && normals[k].dot(out.normal) < cos_limit) refit = true;
+  if (refit && count > 1) {
+    // Least-squares tangent plane of the blended surface from four blended samples around
+    // (u, v): with a symmetric stencil the plane's normal is the cross product of the two
+    // central differences.
+    const double d = std::max(home.spacing, 1e-12);
+    const Eigen::Vector3d pu1 = blended_position_at(home, others, u + d, v);
+    const Eigen::Vector3d pu0 = blended_position_at(home, others, u - d, v);
+    const Eigen::Vector3d pv1 = blended_position_at(home, others, u, v + d);
+    const Eigen::Vector3d pv0 = blended_position_at(home, others, u, v - d);
+    Eigen::Vector3d n = (pu1 - pu0).cross(pv1 - pv0);
+    if (n.squaredNorm() > 0) {
+      n.normalize();
+      if (n.dot(out.normal) < 0) n = -n;
+      out.normal = n;
+      out.refitted = true;
+    }
+  }
+  return out;
+}
+
+}  // namespace specstream::blend

@@ -1,0 +1,2 @@
+specstream_add_test(test_pipeline SOURCES pipeline_test.cpp
+  LINK specstream_pipeline specstream_synth)

@@ -1,0 +1,73 @@
+#include "support.hpp"
+
+#include <cstdio>
+#include <iostream>
+
+#include "command.hpp"
+#include "specstream/core/error.hpp"
+#include "specstream/core/file_io.hpp"
+#include "specstream/io/point_stream.hpp"
+#include "specstream/store/store.hpp"
+
+namespace specstream::cli {
+
+LoadedCloud load_points(const std::string& path, bool strict) {
+  LoadedCloud c;
+  if (store::is_store(path)) {
+    store::StoreReader reader(path);
+    c.points.reserve(reader.count());
+    reader.for_each_chunk([&](const store::ChunkView& v) {
+      c.points.insert(c.points.end(), v.points, v.points + v.size);
+    });
+    c.attributes = reader.attributes();
+    c.source = "store";
+    return c;
+  }
+  io::ReadOptions options;
+  options.drop_invalid = !strict;
+  auto reader = io::open_point_reader(path, options);
+  const io::CloudInfo& info = reader->info();
+  std::vector<Point> batch(65536);
+  while (size_t n = reader->read(batch.data(), batch.size()))
+    c.points.insert(c.points.end(), batch.begin(), batch.begin() + n);
+  c.attributes = info.attributes;
+  c.dropped = reader->dropped_points();
+  c.comments = info.comments;
+  c.source = "file (" + info.format + ")";
+  if (c.dropped > 0)
+    note("warning: " + path + ": " + std::to_string(c.dropped) +
+         " points with non-finite coordinates or unusable normals were skipped");
+  return c;
+}
+
+void write_points(const std::string& path, const std::vector<Point>& points, uint32_t attributes,
+                  bool ascii, const std::vector<std::string>& comments) {
+  io::WriteOptions options;
+  options.ascii = ascii;
+  options.attributes = attributes;
+  options.comments = comments;
+  auto writer = io::create_point_writer(path, options, points.size());
+  constexpr size_t kBatch = 65536;
+  for (size_t i = 0; i < points.size(); i += kBatch)
+    writer->write(points.data() + i, std::min(kBatch, points.size() - i));
+  writer->commit();
+}
+
+ThreadLimit::ThreadLimit() {
+  if (global_options().threads > 0)
+    control_ = std::make_unique<tbb::global_control>(
+        tbb::global_control::max_allowed_parallelism, global_options().threads);
+}
+
+void write_report(const std::string& path, const nlohmann::ordered_json& report) {
+  const std::string text = report.dump(2) + "\n";
+  fileio::AtomicFile f(path);
+  f.write(text.data(), text.size());
+  f.commit();
+}
+
+void note(const std::string& line) {
+  if (!global_options().quiet) std::cerr << line << "\n";
+}
+
+}  // namespace specstream::cli

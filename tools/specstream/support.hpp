@@ -1,0 +1,46 @@
+// Helpers shared by the subcommands: loading a point file or store into memory, writing
+// points, applying --threads, and the run report.
+#pragma once
+
+#include <tbb/global_control.h>
+
+#include <memory>
+#include <nlohmann/json.hpp>
+#include <string>
+#include <vector>
+
+#include "specstream/geom/point.hpp"
+
+namespace specstream::cli {
+
+struct LoadedCloud {
+  std::vector<Point> points;
+  uint32_t attributes = 0;
+  uint64_t dropped = 0;  // invalid points the reader skipped
+  std::vector<std::string> comments;
+  std::string source;  // "file (ply-binary-le)" or "store"
+};
+
+// Reads a point file (any supported format) or a point store directory.
+LoadedCloud load_points(const std::string& path, bool strict);
+
+// Writes points to a .ply (binary, or ascii) or .xyz file, atomically.
+void write_points(const std::string& path, const std::vector<Point>& points, uint32_t attributes,
+                  bool ascii, const std::vector<std::string>& comments = {});
+
+// Limits TBB to --threads for the lifetime of the object (no limit when threads == 0).
+class ThreadLimit {
+ public:
+  ThreadLimit();
+
+ private:
+  std::unique_ptr<tbb::global_control> control_;
+};
+
+// Writes a JSON report atomically (pretty-printed, keys in a fixed order).
+void write_report(const std::string& path, const nlohmann::ordered_json& report);
+
+// Prints a line to stderr unless --quiet.
+void note(const std::string& line);
+
+}  // namespace specstream::cli
