@@ -1,0 +1,1 @@
+specstream_add_test(test_spectral SOURCES spectral_test.cpp LINK specstream_spectral)
