@@ -42,16 +42,19 @@ void check_params(const LayoutParams& p) {
   if (!(p.nc_epsilon > 0)) throw UsageError("layout: nc_epsilon must be > 0");
 }
 
-// Spacing estimate for a leaf: a surface region of k points with box extents e1 >= e2 >= e3
-// covers about e1 * e2, so the spacing is sqrt(e1 e2 / k). Leaves made tiny by cone splits
-// borrow the estimate of their lowest ancestor with at least 8 points.
+// Spacing estimate for a leaf: a nearly planar region of k points with area A inside a box of
+// extents e0, e1, e2 projects onto the box faces with areas A |n_x|, A |n_y|, A |n_z|, each at
+// most the face area; so A <= sqrt((e0 e1)^2 + (e0 e2)^2 + (e1 e2)^2), a tight bound for flat
+// regions whatever their orientation, and the spacing is sqrt(A / k). Leaves made tiny by cone
+// splits borrow the estimate of their lowest ancestor with at least 8 points.
 double spacing_of(const bsp::BspTree& t, uint32_t node) {
   int32_t v = int32_t(node);
   while (t.nodes[v].count() < 8 && t.nodes[v].parent >= 0) v = t.nodes[v].parent;
   const auto& nd = t.nodes[v];
-  double e[3] = {nd.box.extent(0), nd.box.extent(1), nd.box.extent(2)};
-  std::sort(e, e + 3);
-  return std::sqrt(e[2] * e[1] / double(nd.count()));
+  const double e0 = nd.box.extent(0), e1 = nd.box.extent(1), e2 = nd.box.extent(2);
+  const double area =
+      std::sqrt(e0 * e1 * e0 * e1 + e0 * e2 * e0 * e2 + e1 * e2 * e1 * e2);
+  return std::sqrt(area / double(nd.count()));
 }
 
 }  // namespace

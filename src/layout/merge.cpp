@@ -20,6 +20,10 @@
 namespace specstream::layout::detail {
 namespace {
 
+using Support = std::array<Eigen::Vector3d, 4>;
+const Support kNoSupport{Eigen::Vector3d::Zero(), Eigen::Vector3d::Zero(),
+                         Eigen::Vector3d::Zero(), Eigen::Vector3d::Zero()};
+
 struct PatchState {
   uint32_t count = 0;
   uint32_t version = 0;
@@ -29,7 +33,7 @@ struct PatchState {
   Eigen::Vector3d centre = Eigen::Vector3d::Zero();
   Box3 box;
   double half = 0;  // cone half-angle (support-based, exact)
-  std::array<Eigen::Vector3d, 4> support;
+  Support support = kNoSupport;
   int nsup = 0;
 };
 
@@ -48,7 +52,7 @@ struct Evaluation {
   bool ok = false;
   double phi = 0;
   double half = 0;
-  std::array<Eigen::Vector3d, 4> support;
+  Support support = kNoSupport;
   int nsup = 0;
 };
 
@@ -167,7 +171,7 @@ class Merger {
   // vectors that means the supports have the smallest dot product with the axis, so the cone's
   // half-angle is read off them without another pass over the normals.
   static double half_from_support(const Eigen::Vector3d& centre,
-                                  const std::array<Eigen::Vector3d, 4>& sup, int nsup) {
+                                  const Support& sup, int nsup) {
     const double len = centre.norm();
     if (len < 1e-9) return M_PI;
     const Eigen::Vector3d axis = centre / len;

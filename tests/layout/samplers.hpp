@@ -73,9 +73,10 @@ std::vector<Point> sample_height(size_t n, double x0, double x1, double y0, doub
   return pts;
 }
 
-// Flat for x < 0, bumpy (slopes up to ~1) for x >= 0, on [-1, 1] x [0, 1].
+// Flat for x < 0, bumpy (slopes up to 2, i.e. normals up to 63 degrees off z) for x >= 0, on
+// [-1, 1] x [0, 1].
 inline std::vector<Point> sample_flat_and_bumpy(size_t n, uint64_t seed) {
-  const double a = 0.03, w = 2 * M_PI * 4;
+  const double a = 0.08, w = 2 * M_PI * 4;
   auto f = [=](double x, double y) { return x < 0 ? 0.0 : a * std::sin(w * x) * std::sin(w * y); };
   auto fx = [=](double x, double y) {
     return x < 0 ? 0.0 : a * w * std::cos(w * x) * std::sin(w * y);

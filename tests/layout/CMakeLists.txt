@@ -1,0 +1,1 @@
+specstream_add_test(test_layout SOURCES layout_test.cpp LINK specstream_layout)
