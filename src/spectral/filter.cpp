@@ -314,7 +314,10 @@ double static_gain(const FilterSpec& f, double freq, double spacing) {
 void apply_wiener(const FilterSpec& f, Spectrum& s, double du, double dv, double spacing) {
   const double noise = f.noise_auto ? estimate_noise_power(s, du, dv)
                                     : noise_power_of_sigma(s, f.noise.length(spacing));
-  const double width = std::max(1.0 / (s.nu * du), 1.0 / (s.nv * dv));
+  // Annuli as wide as the grid's (not the mirror transform's) fundamental frequency: the mirror
+  // transform's finer frequency steps carry no extra independent information.
+  const double width = std::max(1.0 / (std::max(1, s.grid_nu) * du),
+                                1.0 / (std::max(1, s.grid_nv) * dv));
   const int hu = s.half_nu();
   double fmax = 0;
   for (int l = 0; l < s.nv; ++l)
@@ -334,9 +337,9 @@ void apply_wiener(const FilterSpec& f, Spectrum& s, double du, double dv, double
   }
   const double sb = f.blur.length(spacing);
   const double c2 = 2.0 * std::numbers::pi * std::numbers::pi * sb * sb;
-  // Independent coefficients per bin: conjugate pairs count once, and a mirror transform holds
-  // each grid coefficient four times.
-  const double dup = 2.0 * s.copies();
+  // Independent coefficients per bin: the full spectrum of a real grid holds each one twice
+  // (conjugate pairs), that of a mirror extension four times ((+-k, +-l) are equal in size).
+  const double dup = s.copies() > 1 ? 4.0 : 2.0;
   double envelope = std::numeric_limits<double>::infinity();
   for (int b = 0; b < nb; ++b) {
     if (cnt[b] <= 0) {

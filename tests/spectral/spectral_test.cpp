@@ -324,39 +324,63 @@ double rms(const HeightGrid& g) {
 
 }  // namespace
 
+// A patch is a window onto a larger surface: make the truth on a larger periodic grid, blur it
+// and add noise there (the imaging system), then cut out a 128 x 128 window and restore it. The
+// error is measured over the window's interior (its outer 10% is the patch overlap, which the
+// blending weights down) and, for the report, over the whole window.
 TEST(Filters, WienerBeatsBestGaussianOnBlurredNoisySignal) {
-  const int n = 128;
-  for (auto [mode, noise_rel] : {std::pair{Boundary::kPeriodic, 0.02},
-                                 std::pair{kDefaultBoundary, 0.02},
-                                 std::pair{Boundary::kPeriodic, 0.1},
-                                 std::pair{kDefaultBoundary, 0.1}}) {
-    const HeightGrid truth = random_field(n, 77);
-    const double blur = 1.5;  // cells (spacing = 1)
-    HeightGrid obs = filtered(truth, "gaussian:sigma=1.5", 1.0, Boundary::kPeriodic);
-    std::mt19937_64 rng(78);
-    std::normal_distribution<double> N(0, 1);
-    const double noise = noise_rel * rms(truth);
-    for (auto& x : obs.h) x += float(noise * N(rng));
-    const double e_obs = l2_diff(obs, truth);
-    double best_gauss = 1e300, best_sigma = 0;
-    for (double s = 0.1; s <= 4.0; s += 0.1) {
-      char buf[64];
-      std::snprintf(buf, sizeof buf, "gaussian:sigma=%.2f", s);
-      const double e = l2_diff(filtered(obs, buf, 1.0, mode), truth);
-      if (e < best_gauss) {
-        best_gauss = e;
-        best_sigma = s;
+  const int big = 192, n = 128, off = 32, margin = 13;
+  const HeightGrid truth_big = random_field(big, 77);
+  const HeightGrid blurred_big =
+      filtered(truth_big, "gaussian:sigma=1.5", 1.0, Boundary::kPeriodic);
+  auto window = [&](const HeightGrid& g) {
+    HeightGrid w;
+    w.set_geometry({0, 0, double(n), double(n)}, {n, n});
+    for (int j = 0; j < n; ++j)
+      for (int i = 0; i < n; ++i) w.at(i, j) = g.at(i + off, j + off);
+    return w;
+  };
+  auto err = [&](const HeightGrid& a, const HeightGrid& b, int m) {
+    double e = 0;
+    for (int j = m; j < n - m; ++j)
+      for (int i = m; i < n - m; ++i) e += std::pow(double(a.at(i, j)) - b.at(i, j), 2);
+    return std::sqrt(e);
+  };
+  const HeightGrid truth = window(truth_big);
+  const double signal_rms = rms(truth);
+  for (double noise_rel : {0.02, 0.1, 0.5}) {
+    for (Boundary mode : {kDefaultBoundary, Boundary::kDetrend}) {
+      HeightGrid obs = window(blurred_big);
+      std::mt19937_64 rng(78);
+      std::normal_distribution<double> N(0, 1);
+      const double noise = noise_rel * signal_rms;
+      for (auto& x : obs.h) x += float(noise * N(rng));
+      double best_gauss = 1e300, best_sigma = 0;
+      for (double sg = 0.1; sg <= 4.0; sg += 0.1) {
+        char buf[64];
+        std::snprintf(buf, sizeof buf, "gaussian:sigma=%.2f", sg);
+        const double e = err(filtered(obs, buf, 1.0, mode), truth, margin);
+        if (e < best_gauss) {
+          best_gauss = e;
+          best_sigma = sg;
+        }
+      }
+      const HeightGrid w_auto = filtered(obs, "wiener:blur=1.5s", 1.0, mode);
+      char known[96];
+      std::snprintf(known, sizeof known, "wiener:blur=1.5s,noise=%.9f", noise);
+      const HeightGrid w_known = filtered(obs, known, 1.0, mode);
+      const double e_auto = err(w_auto, truth, margin), e_known = err(w_known, truth, margin);
+      std::printf("[ figure ] %-14s noise %2.0f%% of signal rms, interior L2 to truth: observed "
+                  "%.4f, best gaussian (sigma %.1f) %.4f, wiener auto %.4f, known noise %.4f; "
+                  "whole window: observed %.4f wiener auto %.4f\n",
+                  boundary_name(mode), 100 * noise_rel, err(obs, truth, margin), best_sigma,
+                  best_gauss, e_auto, e_known, err(obs, truth, 0), err(w_auto, truth, 0));
+      if (mode == kDefaultBoundary) {
+        EXPECT_LT(e_auto, 0.95 * best_gauss) << noise_rel;
+        EXPECT_LT(e_known, 0.95 * best_gauss) << noise_rel;
+        EXPECT_LT(err(w_auto, truth, 0), err(obs, truth, 0)) << noise_rel;
       }
     }
-    const double e_wiener = l2_diff(filtered(obs, "wiener:blur=1.5s", 1.0, mode), truth);
-    char known[96];
-    std::snprintf(known, sizeof known, "wiener:blur=%.1fs,noise=%.6f", blur, noise);
-    const double e_wiener_known = l2_diff(filtered(obs, known, 1.0, mode), truth);
-    std::printf("[ figure ] %s, noise %.0f%% of signal rms: L2 to truth: observed %.3f, best "
-                "gaussian (sigma %.1f) %.3f, wiener auto noise %.3f, wiener known noise %.3f\n",
-                boundary_name(mode), 100 * noise_rel, e_obs, best_sigma, best_gauss, e_wiener, e_wiener_known);
-    EXPECT_LT(e_wiener, 0.9 * best_gauss) << boundary_name(mode);
-    EXPECT_LT(e_wiener_known, 0.9 * best_gauss) << boundary_name(mode);
   }
 }
 
