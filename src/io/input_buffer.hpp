@@ -3,6 +3,7 @@
 // the buffer, so no file is ever held whole in memory and no per-point allocation happens.
 #pragma once
 
+#include <algorithm>
 #include <charconv>
 #include <cmath>
 #include <cstdint>
@@ -22,9 +23,27 @@ inline constexpr size_t kBufferBytes = size_t(1) << 20;
 
 class InputBuffer {
  public:
+  // The buffer holds `capacity` bytes, or the whole input plus one byte when that is smaller
+  // (a small file needs no large buffer); never fewer than 256.
   explicit InputBuffer(std::unique_ptr<fileio::ByteSource> source,
                        size_t capacity = kBufferBytes)
-      : source_(std::move(source)), buf_(capacity) {}
+      : source_(std::move(source)) {
+    if (auto n = source_->size(); n && *n < capacity) capacity = static_cast<size_t>(*n) + 1;
+    capacity_ = std::max<size_t>(capacity, 256);
+    buf_.reset(new char[capacity_]);  // not zero-filled: only bytes read are ever looked at
+  }
+
+  // Grows the buffer to hold at least `n` bytes (e.g. one whole binary record).
+  void reserve(size_t n) {
+    if (n <= capacity_) return;
+    std::unique_ptr<char[]> bigger(new char[n]);
+    if (end_ > pos_) std::memcpy(bigger.get(), buf_.get() + pos_, end_ - pos_);
+    base_ += pos_;
+    end_ -= pos_;
+    pos_ = 0;
+    buf_ = std::move(bigger);
+    capacity_ = n;
+  }
 
   const std::string& name() const { return source_->name(); }
   std::optional<uint64_t> size() const { return source_->size(); }
@@ -33,18 +52,18 @@ class InputBuffer {
   // returns available().
   size_t fill(size_t n) {
     if (end_ - pos_ >= n) return end_ - pos_;
-    if (n > buf_.size()) n = buf_.size();
+    if (n > capacity_) n = capacity_;
     compact();
     while (end_ < n && !eof_) {
-      const size_t got = source_->read(buf_.data() + end_, buf_.size() - end_);
+      const size_t got = source_->read(buf_.get() + end_, capacity_ - end_);
       if (got == 0) eof_ = true;
       end_ += got;
     }
     return end_ - pos_;
   }
-  const char* data() const { return buf_.data() + pos_; }
+  const char* data() const { return buf_.get() + pos_; }
   size_t available() const { return end_ - pos_; }
-  size_t capacity() const { return buf_.size(); }
+  size_t capacity() const { return capacity_; }
   void consume(size_t n) { pos_ += n; }
   uint64_t offset() const { return base_ + pos_; }  // file offset of data()
   bool at_end() { return fill(1) == 0; }
@@ -66,7 +85,7 @@ class InputBuffer {
   bool next_line(std::string_view& line) {
     size_t scanned = 0;
     for (;;) {
-      const char* start = buf_.data() + pos_;
+      const char* start = buf_.get() + pos_;
       const size_t avail = end_ - pos_;
       const void* nl = avail > scanned ? std::memchr(start + scanned, '\n', avail - scanned)
                                        : nullptr;
@@ -78,10 +97,10 @@ class InputBuffer {
         break;
       }
       scanned = avail;
-      if (eof_ || (pos_ == 0 && end_ == buf_.size())) {
+      if (eof_ || (pos_ == 0 && end_ == capacity_)) {
         if (!eof_) {
           throw FormatError::at_line(name(), line_ + 1,
-                                     "line longer than " + std::to_string(buf_.size()) +
+                                     "line longer than " + std::to_string(capacity_) +
                                          " bytes; expected a text line");
         }
         if (avail == 0) return false;
@@ -104,14 +123,15 @@ class InputBuffer {
   void compact() {
     if (pos_ == 0) return;
     const size_t avail = end_ - pos_;
-    if (avail) std::memmove(buf_.data(), buf_.data() + pos_, avail);
+    if (avail) std::memmove(buf_.get(), buf_.get() + pos_, avail);
     base_ += pos_;
     pos_ = 0;
     end_ = avail;
   }
 
   std::unique_ptr<fileio::ByteSource> source_;
-  std::vector<char> buf_;
+  std::unique_ptr<char[]> buf_;
+  size_t capacity_ = 0;
   size_t pos_ = 0, end_ = 0;
   uint64_t base_ = 0;
   uint64_t line_ = 0;

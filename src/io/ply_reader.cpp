@@ -266,6 +266,7 @@ class PlyReader final : public PointReader {
       header_error("vertex record of " + std::to_string(bytes) + " bytes is too large (limit " +
                    std::to_string(kMaxRecordBytes) + ")");
     check_counts_against_size();
+    if (!ascii_) in_->reserve(static_cast<size_t>(record_bytes_));
   }
 
   void setup_vertex() {

@@ -36,7 +36,7 @@ std::unique_ptr<PointReader> open_point_reader(const std::string& path,
 std::unique_ptr<PointReader> open_point_reader(std::unique_ptr<fileio::ByteSource> source,
                                                const std::string& format_hint,
                                                const ReadOptions& options) {
-  auto in = std::make_unique<detail::InputBuffer>(std::move(source));
+  auto in = std::make_unique<detail::InputBuffer>(std::move(source), options.buffer_bytes);
   std::string hint = lower(format_hint);
   if (!hint.empty() && hint.front() == '.') hint.erase(0, 1);
   if (hint != "ply" && hint != "xyz" && hint != "pts" && hint != "txt" && hint != "csv" &&

@@ -1,1 +1,4 @@
 specstream_add_test(test_io SOURCES io_test.cpp LINK specstream_io)
+# Throughput benchmark (run by hand; see the comment in io_bench.cpp).
+add_executable(bench_io io_bench.cpp)
+target_link_libraries(bench_io PRIVATE specstream_io)

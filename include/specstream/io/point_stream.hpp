@@ -33,6 +33,9 @@ struct CloudInfo {
 // What readers do with points whose position is NaN/Inf, or whose normal is zero/non-finite.
 struct ReadOptions {
   bool drop_invalid = true;  // true: drop and count them; false: throw FormatError at the first
+  // Size of the reader's input buffer (the reader's whole working set besides the caller's
+  // batch); also the longest accepted text line. Small inputs get a buffer just their size.
+  size_t buffer_bytes = size_t(1) << 20;
 };
 
 class PointReader {
