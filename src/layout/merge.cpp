@@ -114,7 +114,7 @@ class Merger {
       auto eval_range = [&](size_t lo, size_t hi) {
         for (size_t i = lo; i < hi; ++i) around[i] = evaluate(e.a, nbs[i]);
       };
-      if (nbs.size() > 2 && st_[e.a].count > 2000) {
+      if (nbs.size() > 2 && st_[e.a].count > 1000) {
         tbb::parallel_for(tbb::blocked_range<size_t>(0, nbs.size(), 1),
                           [&](const auto& r) { eval_range(r.begin(), r.end()); });
       } else {
@@ -210,21 +210,42 @@ class Merger {
     box.add(Q.box);
     if (p_.max_patch_extent > 0 && box.diagonal() > p_.max_patch_extent) return ev;
 
-    // Union cone, exactly: the ball of all normals of both patches, with the two supports tried
-    // first (when they already span the union's ball, one pass over the normals confirms it).
+    // Union cone, exactly. Fast path: the ball of the two support sets (<= 8 points) is the
+    // union's ball whenever it already holds every normal of both patches, which one in-place
+    // pass over their leaf ranges confirms. Otherwise the normals are gathered and solved with
+    // the supports and the worst violator tried first.
     Scratch& s = scratch();
     s.buf.clear();
     s.first.clear();
     for (int q = 0; q < P.nsup; ++q) s.buf.push_back(P.support[q]);
     for (int q = 0; q < Q.nsup; ++q) s.buf.push_back(Q.support[q]);
-    for (uint32_t q = 0; q < s.buf.size(); ++q) s.first.push_back(q);
+    geom::Ball ball = s.solver.solve(s.buf);
+    const double tol = 1e-12 * (1 + ball.squared_radius);
+    double worst = tol;
+    const Eigen::Vector3d* violator = nullptr;
     for (uint32_t pid : {i, j})
       for (uint32_t l : leaves_[pid]) {
         const LeafPatch& lp = in_.leaves[l];
-        s.buf.insert(s.buf.end(), in_.normals_in_order.begin() + lp.begin,
-                     in_.normals_in_order.begin() + lp.end);
+        for (uint32_t k = lp.begin; k < lp.end; ++k) {
+          const double e = (in_.normals_in_order[k] - ball.centre).squaredNorm() -
+                           ball.squared_radius;
+          if (e > worst) {
+            worst = e;
+            violator = &in_.normals_in_order[k];
+          }
+        }
       }
-    const geom::Ball ball = s.solver.solve(s.buf, s.first);
+    if (violator) {
+      s.buf.push_back(*violator);
+      for (uint32_t q = 0; q < s.buf.size(); ++q) s.first.push_back(q);
+      for (uint32_t pid : {i, j})
+        for (uint32_t l : leaves_[pid]) {
+          const LeafPatch& lp = in_.leaves[l];
+          s.buf.insert(s.buf.end(), in_.normals_in_order.begin() + lp.begin,
+                       in_.normals_in_order.begin() + lp.end);
+        }
+      ball = s.solver.solve(s.buf, s.first);
+    }
     ev.nsup = ball.support_size;
     for (int q = 0; q < ev.nsup; ++q) ev.support[q] = s.buf[ball.support[q]];
     ev.half = half_from_support(ball.centre, ev.support, ev.nsup);

@@ -6,6 +6,7 @@
 
 #include <Eigen/Dense>
 #include <chrono>
+#include <ctime>
 #include <cstring>
 #include <set>
 
@@ -241,11 +242,13 @@ TEST(Layout, BadParametersAndInputs) {
 TEST(Layout, DISABLED_Timing) {
   for (size_t n : {size_t(460800), size_t(1000000)}) {
     const auto pts = samplers::sample_torus(n, 1.0, 0.35, 77);
+    const std::clock_t c0 = std::clock();
     const PatchLayout L = build_layout(pts, LayoutParams{});
+    const double cpu = double(std::clock() - c0) / CLOCKS_PER_SEC;
     const auto& s = L.stats;
     std::printf("%zu points: %u leaves, %llu leaf pairs, %u patches; clustering %.3f s, "
-                "neighbours %.3f s, merging %.3f s, total %.3f s\n",
+                "neighbours %.3f s, merging %.3f s, total %.3f s (process CPU %.3f s)\n",
                 n, s.leaf_patches, (unsigned long long)s.leaf_neighbour_pairs, s.patches,
-                s.seconds_clustering, s.seconds_neighbours, s.seconds_merging, s.seconds_total);
+                s.seconds_clustering, s.seconds_neighbours, s.seconds_merging, s.seconds_total, cpu);
   }
 }
