@@ -7,6 +7,10 @@
 
 namespace specstream::spectral {
 
+// |f| from its components; plain sqrt (the components are never near overflow, and hypot's
+// care costs several times more in the per-coefficient loops).
+static inline double radius(double a, double b) { return std::sqrt(a * a + b * b); }
+
 std::vector<float> power_spectrum(const Spectrum& s) {
   std::vector<float> p(s.c.size());
   for (size_t k = 0; k < s.c.size(); ++k) p[k] = std::norm(s.c[k]);
@@ -86,7 +90,7 @@ double estimate_noise_power(const Spectrum& s, double du, double dv) {
     for (int k = 0; k < hu; ++k) {
       if (mirror && s.nu % 2 == 0 && k == s.nu / 2) continue;
       const double fk = k / (s.nu * du);
-      if (std::hypot(fk, fl) < lim) continue;
+      if (radius(fk, fl) < lim) continue;
       const int m = s.multiplicity(k);
       e += m * double(std::norm(s.at(k, l)));
       n += m;

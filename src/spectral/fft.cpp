@@ -12,6 +12,10 @@
 
 namespace specstream::spectral {
 
+// |f| from its components; plain sqrt (the components are never near overflow, and hypot's
+// care costs several times more in the per-coefficient loops).
+static inline double radius(double a, double b) { return std::sqrt(a * a + b * b); }
+
 static_assert(sizeof(std::complex<float>) == sizeof(fftwf_complex));
 
 const char* boundary_name(Boundary b) {
@@ -24,7 +28,7 @@ const char* boundary_name(Boundary b) {
   return "?";
 }
 
-double Spectrum::freq(int k, int l) const { return std::hypot(freq_u(k), freq_v(l)); }
+double Spectrum::freq(int k, int l) const { return radius(freq_u(k), freq_v(l)); }
 
 int Spectrum::copies() const {
   return (boundary == Boundary::kMirror || boundary == Boundary::kDetrendMirror) ? 4 : 1;

@@ -11,6 +11,10 @@
 
 namespace specstream::spectral {
 
+// |f| from its components; plain sqrt (the components are never near overflow, and hypot's
+// care costs several times more in the per-coefficient loops).
+static inline double radius(double a, double b) { return std::sqrt(a * a + b * b); }
+
 std::string filter_syntax_help() {
   return "Filter syntax: NAME[:KEY=VALUE[,KEY=VALUE...]]; chain several with ';' (applied in\n"
          "order, transfer functions multiply). |f| is the spatial frequency on a patch.\n"
@@ -321,16 +325,19 @@ void apply_wiener(const FilterSpec& f, Spectrum& s, double du, double dv, double
   const int hu = s.half_nu();
   double fmax = 0;
   for (int l = 0; l < s.nv; ++l)
-    fmax = std::max(fmax, std::hypot((hu - 1) / (s.nu * du), s.signed_l(l) / (s.nv * dv)));
+    fmax = std::max(fmax, radius((hu - 1) / (s.nu * du), s.signed_l(l) / (s.nv * dv)));
   const int nb = int(std::floor(fmax / width + 0.5)) + 2;
-  std::vector<double> pw(nb, 0.0), cnt(nb, 0.0);
+  // Per-thread scratch, reused: the filter allocates nothing once warm.
+  thread_local std::vector<double> pw, cnt;
+  pw.assign(nb, 0.0);
+  cnt.assign(nb, 0.0);
   const bool mirror = s.copies() > 1;
   for (int l = 0; l < s.nv; ++l) {
     if (mirror && s.nv % 2 == 0 && l == s.nv / 2) continue;  // structural zeros
     const double fl = s.signed_l(l) / (s.nv * dv);
     for (int k = 0; k < hu; ++k) {
       if (mirror && s.nu % 2 == 0 && k == s.nu / 2) continue;
-      const int b = int(std::floor(std::hypot(k / (s.nu * du), fl) / width + 0.5));
+      const int b = int(std::floor(radius(k / (s.nu * du), fl) / width + 0.5));
       pw[b] += s.multiplicity(k) * double(std::norm(s.at(k, l)));
       cnt[b] += s.multiplicity(k);
     }
@@ -360,17 +367,25 @@ void apply_wiener(const FilterSpec& f, Spectrum& s, double du, double dv, double
     }
     pw[b] = sig;  // blurred-signal power estimate at bin centre
   }
+  // R is separable like any Gaussian: per-column factors, one exp per row.
+  thread_local std::vector<double> rk;
+  rk.resize(hu);
+  for (int k = 0; k < hu; ++k) {
+    const double fk = k / (s.nu * du);
+    rk[k] = std::exp(-c2 * fk * fk);
+  }
   for (int l = 0; l < s.nv; ++l) {
     const double fl = s.signed_l(l) / (s.nv * dv);
+    const double rl = std::exp(-c2 * fl * fl);
     for (int k = 0; k < hu; ++k) {
-      const double fr = std::hypot(k / (s.nu * du), fl);
+      const double fr = radius(k / (s.nu * du), fl);
       double phi = 1.0;
       if (!(k == 0 && l == 0)) {
         const double x = fr / width;
         const int b0 = std::min(int(std::floor(x)), nb - 2);
         const double t = x - b0;
         const double sig = pw[b0] * (1 - t) + pw[b0 + 1] * t;
-        const double r = std::exp(-c2 * fr * fr);
+        const double r = rk[k] * rl;
         const double w = (sig + noise) > 0 ? sig / (sig + noise) : 0.0;
         phi = r > 0 ? std::min(f.max_gain, w / r) : (w > 0 ? f.max_gain : 0.0);
       }
@@ -396,11 +411,29 @@ void FilterChain::apply(Spectrum& s, double du, double dv, double spacing) const
       apply_wiener(f, s, du, dv, spacing);
       continue;
     }
+    if (f.kind == FilterKind::kGaussian) {
+      // Separable: exp(-c (fk^2 + fl^2)) = exp(-c fk^2) exp(-c fl^2); nu + nv exps, not nu * nv.
+      const double sg = f.gaussian_sigma(spacing);
+      const double c = 2.0 * std::numbers::pi * std::numbers::pi * sg * sg;
+      thread_local std::vector<float> gk;
+      gk.resize(hu);
+      for (int k = 0; k < hu; ++k) {
+        const double fk = k / (s.nu * du);
+        gk[k] = float(std::exp(-c * fk * fk));
+      }
+      for (int l = 0; l < s.nv; ++l) {
+        const double fl = s.signed_l(l) / (s.nv * dv);
+        const float gl = float(std::exp(-c * fl * fl));
+        std::complex<float>* row = s.c.data() + size_t(l) * hu;
+        for (int k = 0; k < hu; ++k) row[k] *= gl * gk[k];
+      }
+      continue;
+    }
     for (int l = 0; l < s.nv; ++l) {
       const double fl = s.signed_l(l) / (s.nv * dv);
       std::complex<float>* row = s.c.data() + size_t(l) * hu;
       for (int k = 0; k < hu; ++k) {
-        const double fr = std::hypot(k / (s.nu * du), fl);
+        const double fr = radius(k / (s.nu * du), fl);
         row[k] *= float(static_gain(f, fr, spacing));
       }
     }

@@ -109,10 +109,13 @@ TEST(Fft, PlansReusedAndThreadsAgree) {
   fft.inverse(s, r);
   EXPECT_EQ(fft.plan_count(), plans);  // same size: no new plan
 
-  // Warm transforms allocate nothing (buffers and out.c reused).
+  // Warm transforms and filters allocate nothing (buffers, scratch and out.c reused).
+  const FilterChain warm(parse_filter_chain("wiener:blur=1s;gaussian;bandstop:band=0.1-0.2"));
+  warm.apply(s, g.du, g.dv, 1.0);
   const long before = g_allocs.load();
   for (int k = 0; k < 10; ++k) {
     fft.forward(g, s);
+    warm.apply(s, g.du, g.dv, 1.0);
     fft.inverse(s, r);
   }
   EXPECT_EQ(g_allocs.load() - before, 0);
@@ -465,23 +468,42 @@ TEST(Performance, PatchOf50x50With2500Samples) {
   ASSERT_EQ(size.nu, 50);
   for (const FilterChain* chain : {&gauss, &wiener}) {
     for (Boundary b : {kDefaultBoundary, Boundary::kDetrend}) {
+      using clk = std::chrono::steady_clock;
+      double t_sda = 0, t_fwd = 0, t_flt = 0, t_inv = 0;
+      // The machine is shared: report the fastest of the repetitions per stage (the cost
+      // without interference) beside the mean.
+      double m_sda = 1e300, m_fwd = 1e300, m_flt = 1e300, m_inv = 1e300;
       auto once = [&] {
+        const auto a = clk::now();
         g.set_geometry({0, 0, 1, 1}, size);
         solver.fit(pts, g);
+        const auto b1 = clk::now();
         fft.forward(g, s, b);
+        const auto c = clk::now();
         chain->apply(s, g.du, g.dv, 0.02);
+        const auto d = clk::now();
         fft.inverse(s, y);
+        const auto e = clk::now();
+        auto add = [](double& sum, double& mn, clk::duration dt) {
+          const double x = std::chrono::duration<double, std::micro>(dt).count();
+          sum += x;
+          mn = std::min(mn, x);
+        };
+        add(t_sda, m_sda, b1 - a);
+        add(t_fwd, m_fwd, c - b1);
+        add(t_flt, m_flt, d - c);
+        add(t_inv, m_inv, e - d);
       };
       once();
+      t_sda = t_fwd = t_flt = t_inv = 0;
+      m_sda = m_fwd = m_flt = m_inv = 1e300;
       const int reps = 200;
-      const auto t0 = std::chrono::steady_clock::now();
       for (int r = 0; r < reps; ++r) once();
-      const double us =
-          std::chrono::duration<double, std::micro>(std::chrono::steady_clock::now() - t0)
-              .count() / reps;
-      std::printf("[ figure ] 50x50 grid, 2500 samples, SDA + forward + %s + inverse (%s): "
-                  "%.1f us per patch\n",
-                  chain->specs()[0].text.c_str(), boundary_name(b), us);
+      const double us = (t_sda + t_fwd + t_flt + t_inv) / reps;
+      std::printf("[ figure ] 50x50 grid, 2500 samples, %s, %s: mean %.1f us per patch; "
+                  "fastest %.1f us (SDA %.1f, forward %.1f, filter %.1f, inverse %.1f)\n",
+                  chain->specs()[0].text.c_str(), boundary_name(b), us,
+                  m_sda + m_fwd + m_flt + m_inv, m_sda, m_fwd, m_flt, m_inv);
       EXPECT_LT(us, 20000.0);  // generous: catches pathologies, not noise (also under ASan)
     }
   }

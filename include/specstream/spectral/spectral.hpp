@@ -175,7 +175,7 @@ class FilterChain {
   explicit FilterChain(std::vector<FilterSpec> specs);
   // Multiplies the spectrum by the transfer functions in order. du, dv are the patch grid
   // spacing (model units; usually s.du, s.dv), `spacing` the patch's mean point spacing (for
-  // "s" units). Deterministic; allocates nothing except for Wiener (one radial table).
+  // "s" units). Deterministic; allocates nothing once warm (Wiener keeps per-thread scratch).
   void apply(Spectrum& s, double du, double dv, double spacing) const;
   // Gain of the non-adaptive filters at |f| (Wiener returns its blur-inverse cap; for plots).
   double transfer(double f, double spacing) const;
