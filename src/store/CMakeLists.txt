@@ -4,6 +4,6 @@ if(TARGET specstream_geom)
   list(APPEND store_depends geom)
 endif()
 specstream_add_module(store
-  SOURCES format.cpp writer.cpp reader.cpp
+  SOURCES format.cpp writer.cpp reader.cpp spacing.cpp
   DEPENDS ${store_depends}
   PRIVATE_LIBS PkgConfig::LZ4 PkgConfig::XXHASH Boost::headers)

@@ -188,4 +188,17 @@ class StoreReader {
   std::unique_ptr<Impl> impl_;
 };
 
+// ---- summaries ---------------------------------------------------------------------------
+// Mean nearest-neighbour distance over up to `max_queries` evenly spaced points of the middle
+// chunk, searched among all points of that chunk with a uniform grid hash (cell size from
+// the chunk's two largest extents, sqrt(e1*e2/n)). Exact for that chunk; it equals the cloud's
+// spacing when chunks are spatially coherent (scan order, BSP order) and over-estimates it when
+// the points were stored in random order.
+struct SpacingEstimate {
+  double mean_nn = 0;    // model units; 0 for an empty store or coincident points
+  uint64_t chunk = 0;    // the chunk sampled
+  uint64_t queries = 0;  // points whose nearest neighbour was found
+};
+SpacingEstimate estimate_spacing(const StoreReader& reader, size_t max_queries = 2000);
+
 }  // namespace specstream::store
