@@ -384,6 +384,28 @@ TEST(Ply, ElementsBeforeAndAfterVertexWithListsAreSkipped) {
   }
 }
 
+// More data than the header declares (a heap overflow in some readers): the reader returns
+// exactly the declared vertices and never looks past them.
+TEST(Ply, TrailingDataAfterVerticesIsIgnored) {
+  std::string h = "ply\nformat binary_little_endian 1.0\nelement vertex 2\nproperty float x\n"
+                  "property float y\nproperty float z\nend_header\n";
+  Bin b;
+  for (int i = 0; i < 5 * 3; ++i) b.put(float(i));
+  auto r = mem_reader(h + b.s + "garbage", "more.ply");
+  auto pts = read_all(*r);
+  ASSERT_EQ(pts.size(), 2u);
+  EXPECT_EQ(pts[1].p[2], 5.0);
+}
+
+TEST(Ply, HeaderLongerThanLimit) {
+  std::string h = "ply\nformat ascii 1.0\n";
+  while (h.size() < (4u << 20) + 100) h += "comment " + std::string(100, 'c') + "\n";
+  const std::string msg = error_of([&] { mem_reader(h, "long.ply"); });
+  EXPECT_NE(msg.find("long.ply:"), std::string::npos) << msg;
+  EXPECT_NE(msg.find(": header longer than 4194304 bytes; expected 'end_header'"),
+            std::string::npos) << msg;
+}
+
 TEST(Ply, SniffedFromContentWithoutExtension) {
   std::string f = "ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\n"
                   "property float z\nend_header\n1 2 3\n";
