@@ -27,7 +27,33 @@ struct PrepScratch {
   std::vector<Eigen::Vector3d> world;
   std::vector<Eigen::Vector3d> uvh;
   std::vector<Eigen::Vector2d> uv;
+  std::vector<uint8_t> occupancy;
 };
+
+// Mean point spacing of a patch: sqrt(area / n), with the area the patch's points really
+// cover rather than their bounding rectangle (an L-shaped patch fills half of it). The area is
+// counted on a grid of cells holding about four samples each, where a covered cell is almost
+// surely occupied, so the estimate is the same whatever shape the layout gave the patch.
+double mean_spacing(std::span<const Eigen::Vector3d> uvh, const sda::Rect2& box,
+                    std::vector<uint8_t>& occupancy) {
+  const size_t n = uvh.size();
+  const double area = box.width() * box.height();
+  if (n == 0) return 1e-9;
+  if (!(area > 0)) return std::max(1e-9, std::max(box.width(), box.height()) / n);
+  const double cell = std::sqrt(4.0 * area / n);
+  const int cu = std::max(1, int(std::ceil(box.width() / cell)));
+  const int cv = std::max(1, int(std::ceil(box.height() / cell)));
+  occupancy.assign(size_t(cu) * cv, 0);
+  size_t occupied = 0;
+  for (const auto& p : uvh) {
+    const int i = std::clamp(int((p.x() - box.u0) / cell), 0, cu - 1);
+    const int j = std::clamp(int((p.y() - box.v0) / cell), 0, cv - 1);
+    uint8_t& o = occupancy[size_t(j) * cu + i];
+    occupied += !o;
+    o = 1;
+  }
+  return std::sqrt(std::min(area, occupied * cell * cell) / n);
+}
 
 // Runs body(patch_id) over all patches in parallel, one patch per task.
 template <class Body>
@@ -65,13 +91,9 @@ SpectralModel SpectralModel::build(std::span<const Point> points, const Spectral
     for (uint32_t i : patch.points) s.world.push_back(pos(points[i]));
     out.frame = sda::make_patch_frame(patch.cone.axis, s.world, out.interior);
     out.extended = sda::grow_box(out.interior, params.overlap);
-    const double area = out.interior.width() * out.interior.height();
-    out.spacing = area > 0 ? std::sqrt(area / patch.points.size())
-                           : std::max(out.interior.width(), out.interior.height()) /
-                                 std::max<size_t>(1, patch.points.size());
-    if (!(out.spacing > 0)) out.spacing = 1e-9;
     s.uvh.clear();
     for (const auto& w : s.world) s.uvh.push_back(out.frame.to_local(w));
+    out.spacing = mean_spacing(s.uvh, out.interior, s.occupancy);
     const size_t n_interior = s.uvh.size();
     // Overlap: neighbours' points inside the extended box whose normals pass the widened cone.
     std::vector<uint32_t>& ov = overlaps[id];

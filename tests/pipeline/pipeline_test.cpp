@@ -9,6 +9,7 @@
 #include "specstream/pipeline/spectral_model.hpp"
 #include "specstream/synth/generate.hpp"
 #include "specstream/synth/measure.hpp"
+#include "specstream/synth/nearest.hpp"
 
 using namespace specstream;
 
@@ -123,4 +124,96 @@ TEST(Pipeline, OutputIsIdenticalForOneAndTwoThreads) {
   }
   ASSERT_EQ(a.size(), b.size());
   EXPECT_EQ(0, std::memcmp(a.data(), b.data(), a.size() * sizeof(Point)));
+}
+
+TEST(Pipeline, WienerRestoresBlurBetterThanTheBestGaussian) {
+  // Bumps blurred by a Gaussian of width 0.05 model units, plus noise; the truth is unblurred.
+  const double blur = 0.05;
+  synth::GenerateParams g;
+  g.shape = synth::Shape::kBumpyTorus;
+  g.points = 150000;
+  g.noise = 0.0005;
+  g.seed = 3;
+  const double diag = synth::make_true_surface(g)->diagonal();
+  g.blur = blur / diag;
+  auto pts = synth::generate(g);
+  auto model = pipeline::SpectralModel::build(pts, {});
+  const double input = rms_to_truth(g.shape, pts);
+  double best_gauss = 1e9;
+  std::string best_name;
+  for (const char* w : {"1.5s", "2s", "3s", "4s", "6s"}) {
+    const double e = rms_to_truth(g.shape, run(model, pts, std::string("gaussian:wavelength=") + w));
+    if (e < best_gauss) best_gauss = e, best_name = w;
+  }
+  const double wiener =
+      rms_to_truth(g.shape, run(model, pts, "wiener:blur=" + std::to_string(blur)));
+  std::printf("[ figure ] restoration: RMS to unblurred truth: input %.3e, best gaussian (%s) "
+              "%.3e, wiener %.3e\n", input, best_name.c_str(), best_gauss, wiener);
+  EXPECT_LT(wiener, best_gauss);
+}
+
+TEST(Pipeline, NoSeamsAtPatchBorders) {
+  auto noisy = make(synth::Shape::kBumpyTorus, 150000, 0.002, 0, 11);
+  auto model = pipeline::SpectralModel::build(noisy, {});
+  auto out = run(model, noisy, "gaussian");
+  // A point is "at a border" when a point of another patch lies within 2 grid cells of it.
+  std::vector<std::array<double, 3>> xyz(noisy.size());
+  for (size_t i = 0; i < noisy.size(); ++i) xyz[i] = {noisy[i].p[0], noisy[i].p[1], noisy[i].p[2]};
+  synth::KdTree tree(xyz);
+  const auto& home = model.layout().home_patch;
+  synth::GenerateParams g;
+  g.shape = synth::Shape::kBumpyTorus;
+  auto truth = synth::make_true_surface(g);
+  double se_border = 0, se_inner = 0;
+  size_t n_border = 0, n_inner = 0;
+  for (size_t i = 0; i < noisy.size(); ++i) {
+    const auto& patch = model.patches()[home[i]];
+    const double cell = std::max(patch.spectrum.du, patch.spectrum.dv);
+    // Nearest point of another patch: search the overlap partners' points via the tree by
+    // probing points around i; the exact test uses the covering list as candidates.
+    bool border = false;
+    for (uint32_t c : model.covering(i)) {
+      for (uint32_t j : model.layout().patches[c].points) {
+        double d2 = 0;
+        for (int a = 0; a < 3; ++a) d2 += (xyz[j][a] - xyz[i][a]) * (xyz[j][a] - xyz[i][a]);
+        if (d2 < 4 * cell * cell) {
+          border = true;
+          break;
+        }
+      }
+      if (border) break;
+    }
+    const double d = truth->distance({out[i].p[0], out[i].p[1], out[i].p[2]});
+    (border ? se_border : se_inner) += d * d;
+    ++(border ? n_border : n_inner);
+  }
+  const double rms_border = std::sqrt(se_border / n_border), rms_inner = std::sqrt(se_inner / n_inner);
+  std::printf("[ figure ] seams: RMS to truth within 2 cells of a border %.3e (%zu points), "
+              "interior %.3e (%zu points), ratio %.3f\n", rms_border, n_border, rms_inner, n_inner,
+              rms_border / rms_inner);
+  ASSERT_GT(n_border, noisy.size() / 50);
+  EXPECT_LE(rms_border, 1.5 * rms_inner);
+}
+
+TEST(Pipeline, OutputBarelyDependsOnTheLayout) {
+  const double sigma_rel = 0.002;
+  auto noisy = make(synth::Shape::kBumpyTorus, 120000, sigma_rel, 0, 5);
+  pipeline::SpectralParams a, b;
+  b.layout.leaf_min = 12;
+  b.layout.leaf_max = 50;
+  b.layout.max_patch_points = 1500;
+  auto model_a = pipeline::SpectralModel::build(noisy, a);
+  auto model_b = pipeline::SpectralModel::build(noisy, b);
+  auto out_a = run(model_a, noisy, "gaussian");
+  auto out_b = run(model_b, noisy, "gaussian");
+  double se = 0;
+  for (size_t i = 0; i < noisy.size(); ++i)
+    for (int k = 0; k < 3; ++k) se += (out_a[i].p[k] - out_b[i].p[k]) * (out_a[i].p[k] - out_b[i].p[k]);
+  const double rms = std::sqrt(se / noisy.size());
+  const double sigma = sigma_rel * diagonal(noisy);
+  std::printf("[ figure ] layout invariance: %u vs %u patches, RMS difference %.3e = %.2f of "
+              "the noise sigma\n", model_a.stats().patches, model_b.stats().patches, rms,
+              rms / sigma);
+  EXPECT_NE(model_a.stats().patches, model_b.stats().patches);
+  EXPECT_LT(rms, 0.35 * sigma);
 }
