@@ -33,7 +33,7 @@ constexpr double kPi = std::numbers::pi;
 
 double brute_force_min_area(const std::vector<Vector2d>& pts, double* best_angle) {
   double best = 1e300;
-  const int steps = 20000;
+  const int steps = 6000;
   for (int s = 0; s < steps; ++s) {
     const double a = (kPi / 2) * s / steps;
     const double c = std::cos(a), sn = std::sin(a);

@@ -497,7 +497,11 @@ TEST(Performance, PatchOf50x50With2500Samples) {
       once();
       t_sda = t_fwd = t_flt = t_inv = 0;
       m_sda = m_fwd = m_flt = m_inv = 1e300;
+#if defined(__SANITIZE_ADDRESS__)
+      const int reps = 10;  // timing means nothing under the sanitizers; keep the run short
+#else
       const int reps = 200;
+#endif
       for (int r = 0; r < reps; ++r) once();
       const double us = (t_sda + t_fwd + t_flt + t_inv) / reps;
       std::printf("[ figure ] 50x50 grid, 2500 samples, %s, %s: mean %.1f us per patch; "
