@@ -193,8 +193,11 @@ Manifest parse_manifest(const uint8_t* d, size_t size, const std::string& path) 
       fail(path, e + 12, who + "raw size " + std::to_string(c.raw_size) + " is not " +
                              std::to_string(c.point_count) + " points x " + std::to_string(bpp) +
                              " bytes");
+    // LZ4 expands at most ~255x (each extra match-length byte adds 255 bytes): a larger raw
+    // size is impossible, and refusing it bounds what a crafted manifest makes us allocate.
     if (c.compressed_size == 0 ||
-        c.compressed_size > uint32_t(LZ4_compressBound(static_cast<int>(c.raw_size))))
+        c.compressed_size > uint32_t(LZ4_compressBound(static_cast<int>(c.raw_size))) ||
+        uint64_t(c.raw_size) > 256ull * c.compressed_size + 64)
       fail(path, e + 8, who + "compressed size " + std::to_string(c.compressed_size) +
                             " is impossible for " + std::to_string(c.raw_size) + " raw bytes");
     for (int k = 0; k < 3; ++k) {
@@ -337,7 +340,7 @@ void encode_raw(const Point* pts, uint32_t n, uint32_t attributes, bool shuffle,
 }
 
 void decode_raw(const uint8_t* raw, const ChunkInfo& info, uint32_t attributes, bool shuffle,
-                Point* out) {
+                Point* out, const std::string& path) {
   const size_t n = info.point_count;
   const uint32_t fa = float_arrays(attributes);
   // The sink only reads through `base`; the cast keeps one helper for both directions.
@@ -345,6 +348,9 @@ void decode_raw(const uint8_t* raw, const ChunkInfo& info, uint32_t attributes, 
   for (size_t j = 0; j < n; ++j) {
     Point& q = out[j];
     for (int k = 0; k < 3; ++k) q.p[k] = info.origin[k] + double(src.get(uint32_t(k), j));
+    if (!finite_position(q))  // only a crafted chunk (valid checksum) can get here
+      fail(path, info.offset, "chunk " + std::to_string(info.id) + ": point " +
+                                  std::to_string(j) + " decodes to a non-finite position");
     q.n[0] = q.n[1] = q.n[2] = 0;
     q.intensity = 0;
     q.rgb[0] = q.rgb[1] = q.rgb[2] = 0;

@@ -62,7 +62,7 @@ void encode_raw(const Point* points, uint32_t n, uint32_t attributes, bool shuff
                 ChunkInfo& info, std::vector<uint8_t>& raw);
 // Decodes the raw layout (exactly info.raw_size bytes) into info.point_count points.
 void decode_raw(const uint8_t* raw, const ChunkInfo& info, uint32_t attributes, bool shuffle,
-                Point* out);
+                Point* out, const std::string& path);
 
 // Verifies the checksum of a chunk's compressed bytes and decompresses them into `raw`
 // (resized to exactly info.raw_size), requiring the exact size. Throws FormatError naming

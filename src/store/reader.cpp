@@ -74,7 +74,7 @@ struct StoreReader::Impl {
     format::check_and_decompress(base + c.offset, c, manifest.store_id, manifest.chunks.size(),
                                  points_path, raw);
     format::decode_raw(raw.data(), c, manifest.attributes,
-                       (manifest.flags & format::kFlagShuffle) != 0, out);
+                       (manifest.flags & format::kFlagShuffle) != 0, out, points_path);
   }
 };
 

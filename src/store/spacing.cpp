@@ -24,8 +24,10 @@ SpacingEstimate estimate_spacing(const StoreReader& reader, size_t max_queries) 
   // chunks fall back to the largest extent over n.
   double cell = std::sqrt(e[2] * e[1] / double(n));
   if (!(cell > 0)) cell = e[2] / double(n);
-  if (!(cell > 0)) return out;  // all points coincide
-  cell *= 2;                    // about four points per occupied cell
+  if (!(cell > 0) || !std::isfinite(e[2])) return out;  // all points coincide
+  cell *= 2;  // about four points per occupied cell
+  // At most 2^20 cells per axis, so cell coordinates fit the hash key (and an int64).
+  cell = std::max(cell, std::ldexp(e[2], -20));
   auto coord = [&](const Point& q, int k) {
     return static_cast<int64_t>(std::floor((q.p[k] - box.lo[k]) / cell));
   };
