@@ -1,7 +1,7 @@
 // The synthetic scan generator (see generate.hpp).
 #include "specstream/synth/generate.hpp"
 
-#include <tbb/parallel_for.h>
+#include <tbb/parallel_pipeline.h>
 
 #include <algorithm>
 #include <charconv>
@@ -91,17 +91,33 @@ void generate(const GenerateParams& params,
   validate(params);
   const auto surface = make_surface(params);
   const uint64_t batches = (params.points + kGenerateBatch - 1) / kGenerateBatch;
-  // A group of batches is made in parallel, then handed on in order: bounded memory
-  // (kGroup x 3 MiB) and output independent of the thread count.
-  constexpr uint64_t kGroup = 8;
-  std::vector<std::vector<Point>> group(kGroup);
-  for (uint64_t b0 = 0; b0 < batches; b0 += kGroup) {
-    const uint64_t nb = std::min(kGroup, batches - b0);
-    tbb::parallel_for(uint64_t{0}, nb, [&](uint64_t i) {
-      generate_batch(*surface, params, b0 + i, group[i]);
-    });
-    for (uint64_t i = 0; i < nb; ++i) consumer(std::span<const Point>(group[i]));
-  }
+  // A pipeline: batch indices in order -> batches made in parallel -> consumer in order. At
+  // most kTokens batches are in flight, and since both ends are serial and in order, batch b
+  // is consumed before batch b + kTokens starts, so slot b % kTokens can be reused: bounded
+  // memory (kTokens x 3 MiB), no allocation per batch, output independent of thread count,
+  // and generation overlaps with the consumer (usually the file writer).
+  constexpr size_t kTokens = 8;
+  std::vector<std::vector<Point>> slots(kTokens);
+  uint64_t next = 0;
+  tbb::parallel_pipeline(
+      kTokens,
+      tbb::make_filter<void, uint64_t>(tbb::filter_mode::serial_in_order,
+                                       [&](tbb::flow_control& fc) -> uint64_t {
+                                         if (next == batches) {
+                                           fc.stop();
+                                           return 0;
+                                         }
+                                         return next++;
+                                       }) &
+          tbb::make_filter<uint64_t, uint64_t>(tbb::filter_mode::parallel,
+                                               [&](uint64_t b) {
+                                                 generate_batch(*surface, params, b,
+                                                                slots[b % kTokens]);
+                                                 return b;
+                                               }) &
+          tbb::make_filter<uint64_t, void>(tbb::filter_mode::serial_in_order, [&](uint64_t b) {
+            consumer(std::span<const Point>(slots[b % kTokens]));
+          }));
 }
 
 std::vector<Point> generate(const GenerateParams& params) {

@@ -5,6 +5,8 @@
 #include <cmath>
 #include <numbers>
 
+#include "specstream/core/error.hpp"
+
 namespace specstream::synth {
 namespace {
 
@@ -34,25 +36,46 @@ struct Patch {
   Vec3 x, xu, xv;
 };
 
-// Closest point by Gauss-Newton on E(u,v) = |X(u,v) - p|^2 / 2 with a backtracking line
-// search. The Gauss-Newton direction is always a descent direction and its fixed points are
-// exactly the critical points of E (residual orthogonal to both tangents), so the answer is as
-// accurate as the convergence test, however rough the starting guess from the base shape.
-// Convergence is quadratic at zero residual and linear (rate ~ distance x curvature) otherwise.
+// Closest point by minimising E(u,v) = |X(u,v) - p|^2 / 2 with a backtracking line search.
+// The first steps are Gauss-Newton (always a descent direction); its fixed points are exactly
+// the critical points of E (residual orthogonal to both tangents), so the answer is as accurate
+// as the convergence test, however rough the start from the base shape. Gauss-Newton converges
+// only linearly (rate ~ distance x curvature) off the surface, so after a few steps the full
+// Newton step is used, with the second derivatives of X taken by central differences of the
+// analytic tangents (they only steer the step; the fixed point stays exact), falling back to
+// Gauss-Newton where that Hessian is not positive definite.
 template <class Eval>
-bool gauss_newton(const Vec3& p, double& u, double& v, const Eval& eval, double length_scale,
-                  Patch& at) {
+bool closest_parameters(const Vec3& p, double& u, double& v, const Eval& eval,
+                        double length_scale, Patch& at) {
   at = eval(u, v);
   Vec3 r = sub(at.x, p);
   double e = dot(r, r);
-  const double tol = 1e-15 * length_scale;
-  for (int it = 0; it < 200; ++it) {
+  // A step this small moves the distance by ~step^2 and the closest point by ~step: both far
+  // below any use of it.
+  const double tol = 1e-12 * length_scale;
+  constexpr int kGaussNewtonSteps = 4;
+  constexpr double kFd = 1e-5;
+  for (int it = 0; it < 100; ++it) {
     const double a = dot(at.xu, at.xu), b = dot(at.xu, at.xv), c = dot(at.xv, at.xv);
     const double gu = dot(at.xu, r), gv = dot(at.xv, r);
-    const double det = a * c - b * b;
+    double haa = a, hab = b, hbb = c;
+    if (it >= kGaussNewtonSteps) {
+      const Patch up = eval(u + kFd, v), um = eval(u - kFd, v);
+      const Patch vp = eval(u, v + kFd), vm = eval(u, v - kFd);
+      const double s = 0.5 / kFd;
+      const double raa = dot(r, sub(up.xu, um.xu)) * s;
+      const double rab = dot(r, sub(vp.xu, vm.xu)) * s;
+      const double rbb = dot(r, sub(vp.xv, vm.xv)) * s;
+      if (a + raa > 0 && (a + raa) * (c + rbb) - (b + rab) * (b + rab) > 0) {
+        haa = a + raa;
+        hab = b + rab;
+        hbb = c + rbb;
+      }
+    }
+    const double det = haa * hbb - hab * hab;
     if (!(det > 0)) return false;
-    const double du = -(c * gu - b * gv) / det;
-    const double dv = -(a * gv - b * gu) / det;
+    const double du = -(hbb * gu - hab * gv) / det;
+    const double dv = -(haa * gv - hab * gu) / det;
     const double step = std::sqrt(du * du * a + 2 * du * dv * b + dv * dv * c);
     if (step <= tol) return true;
     double t = 1.0;
@@ -122,6 +145,11 @@ class Torus final : public Surface {
         nominal_height_ += std::abs(b.amplitude);
         b.amplitude *= blur_attenuation(torus_bump_frequency(b), blur_);
         bumps_.push_back(b);
+        phase_cos_.push_back(std::cos(b.phase));
+        phase_sin_.push_back(std::sin(b.phase));
+        max_m_ = std::max(max_m_, std::abs(b.m));
+        max_n_ = std::max(max_n_, std::abs(b.n));
+        if (max_m_ > kMaxHarmonic || max_n_ > kMaxHarmonic) throw Error("torus bump too fine");
       }
     }
     double hmax = 0, htheta = 0, hphi = 0;
@@ -158,10 +186,28 @@ class Torus final : public Surface {
     const Vec3 n{cp * ct, cp * st, sp};
     const Vec3 et{-st, ct, 0};
     const Vec3 ep{-sp * ct, -sp * st, cp};
+    // sin and cos of m theta + n phi + phase by angle addition from powers of e^{i theta}
+    // and e^{i phi}: a few multiplications instead of two library calls per bump.
+    constexpr int kSize = kMaxHarmonic + 1;
+    double cm[kSize], sm[kSize], cn[kSize], sn[kSize];
+    cm[0] = cn[0] = 1;
+    sm[0] = sn[0] = 0;
+    for (int k = 1; k <= max_m_; ++k) {
+      cm[k] = cm[k - 1] * ct - sm[k - 1] * st;
+      sm[k] = sm[k - 1] * ct + cm[k - 1] * st;
+    }
+    for (int k = 1; k <= max_n_; ++k) {
+      cn[k] = cn[k - 1] * cp - sn[k - 1] * sp;
+      sn[k] = sn[k - 1] * cp + cn[k - 1] * sp;
+    }
     double h = 0, ht = 0, hp = 0;
-    for (const auto& b : bumps_) {
-      const double arg = b.m * theta + b.n * phi + b.phase;
-      const double s = std::sin(arg), c = std::cos(arg);
+    for (size_t i = 0; i < bumps_.size(); ++i) {
+      const TorusBump& b = bumps_[i];
+      const double c1 = cm[std::abs(b.m)], s1 = b.m < 0 ? -sm[-b.m] : sm[b.m];
+      const double c2 = cn[std::abs(b.n)], s2 = b.n < 0 ? -sn[-b.n] : sn[b.n];
+      const double ca = c1 * c2 - s1 * s2, sa = s1 * c2 + c1 * s2;
+      const double s = sa * phase_cos_[i] + ca * phase_sin_[i];
+      const double c = ca * phase_cos_[i] - sa * phase_sin_[i];
       h += b.amplitude * s;
       ht += b.amplitude * b.m * c;
       hp += b.amplitude * b.n * c;
@@ -201,7 +247,7 @@ class Torus final : public Surface {
       return c;
     }
     Patch at;
-    c.converged = gauss_newton(
+    c.converged = closest_parameters(
         p, theta, phi, [this](double t, double f) { return eval(t, f).patch; }, 1.0, at);
     c.point = at.x;
     c.normal = normalized(eval(theta, phi).normal);
@@ -210,8 +256,11 @@ class Torus final : public Surface {
   }
 
  private:
+  static constexpr int kMaxHarmonic = 32;
   bool bumpy_;
   std::vector<TorusBump> bumps_;
+  std::vector<double> phase_cos_, phase_sin_;
+  int max_m_ = 0, max_n_ = 0;
   double nominal_height_ = 0;
   double max_area_element_ = 0;
 };
@@ -346,7 +395,7 @@ class HeightField final : public Surface {
     }
     double x = p[0], y = p[1];
     Patch at;
-    c.converged = gauss_newton(
+    c.converged = closest_parameters(
         p, x, y, [this](double u, double v) { return patch(u, v); }, 1.0, at);
     c.point = at.x;
     c.normal = normalized({-at.xu[2], -at.xv[2], 1.0});

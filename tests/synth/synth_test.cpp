@@ -74,7 +74,7 @@ TEST_P(EveryShape, DistanceRecoversKnownOffsets) {
   Rng rng(77);
   double worst_d = 0, worst_p = 0, worst_n = 0;
   for (const auto& q : pts) {
-    const double off = rng.uniform(-0.01, 0.01) * diag;
+    const double off = rng.uniform(-0.03, 0.03) * diag;
     const Vec3 moved{q.p[0] + off * q.n[0], q.p[1] + off * q.n[1], q.p[2] + off * q.n[2]};
     const auto c = surface->closest(moved);
     ASSERT_TRUE(c.converged);

@@ -3,10 +3,10 @@
 // Every module's tests need ground truth: a point cloud sampled from a surface whose exact
 // position and normal are known everywhere, so that any output cloud can be measured against
 // it. A Surface samples itself uniformly by area (with exact unit normals) and answers
-// closest-point queries: exact for the sphere, torus and plane, and by converged Gauss-Newton
+// closest-point queries: exact for the sphere, torus and plane, and by converged Newton
 // iteration on the surface parameters for the displaced shapes (bumpy torus, terrain,
-// flat-curved), accurate to far below 1e-6 of the diagonal for points within about 1% of the
-// diagonal from the surface.
+// flat-curved), accurate to ~1e-9 of the diagonal for points within 3% of the diagonal from
+// the surface (tested); farther out a rare point may report converged = false.
 //
 // The displaced shapes are sums of sinusoids (plus smooth Gaussian hills on the terrain), so a
 // Gaussian blur of width W is analytic: a sinusoid of spatial frequency f (cycles per unit
