@@ -55,10 +55,10 @@ std::unique_ptr<Surface> make_true_surface(const GenerateParams& params) {
 void generate_batch(const Surface& surface, const GenerateParams& params, uint64_t batch,
                     std::vector<Point>& out) {
   const uint64_t first = batch * kGenerateBatch;
-  const size_t n = first >= params.points
-                       ? 0
-                       : static_cast<size_t>(std::min<uint64_t>(kGenerateBatch,
-                                                                params.points - first));
+  const size_t n =
+      first >= params.points
+          ? 0
+          : static_cast<size_t>(std::min<uint64_t>(kGenerateBatch, params.points - first));
   out.resize(n);
   if (n == 0) return;
   Rng rng = Rng::for_stream(params.seed, batch);

@@ -13,11 +13,21 @@ namespace {
 constexpr double kPi = std::numbers::pi;
 constexpr double kTwoPi = 2.0 * std::numbers::pi;
 
-inline Vec3 add(const Vec3& a, const Vec3& b) { return {a[0] + b[0], a[1] + b[1], a[2] + b[2]}; }
-inline Vec3 sub(const Vec3& a, const Vec3& b) { return {a[0] - b[0], a[1] - b[1], a[2] - b[2]}; }
-inline Vec3 scale(const Vec3& a, double s) { return {a[0] * s, a[1] * s, a[2] * s}; }
-inline double dot(const Vec3& a, const Vec3& b) { return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]; }
-inline double norm(const Vec3& a) { return std::sqrt(dot(a, a)); }
+inline Vec3 add(const Vec3& a, const Vec3& b) {
+  return {a[0] + b[0], a[1] + b[1], a[2] + b[2]};
+}
+inline Vec3 sub(const Vec3& a, const Vec3& b) {
+  return {a[0] - b[0], a[1] - b[1], a[2] - b[2]};
+}
+inline Vec3 scale(const Vec3& a, double s) {
+  return {a[0] * s, a[1] * s, a[2] * s};
+}
+inline double dot(const Vec3& a, const Vec3& b) {
+  return a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+}
+inline double norm(const Vec3& a) {
+  return std::sqrt(dot(a, a));
+}
 inline Vec3 normalized(const Vec3& a) {
   const double l = norm(a);
   return l > 0 ? scale(a, 1.0 / l) : Vec3{0, 0, 1};
@@ -45,8 +55,8 @@ struct Patch {
 // analytic tangents (they only steer the step; the fixed point stays exact), falling back to
 // Gauss-Newton where that Hessian is not positive definite.
 template <class Eval>
-bool closest_parameters(const Vec3& p, double& u, double& v, const Eval& eval,
-                        double length_scale, Patch& at) {
+bool closest_parameters(const Vec3& p, double& u, double& v, const Eval& eval, double length_scale,
+                        Patch& at) {
   at = eval(u, v);
   Vec3 r = sub(at.x, p);
   double e = dot(r, r);
@@ -283,7 +293,8 @@ constexpr double kWindowLo = -0.1, kWindowHi = 0.2;
 
 class HeightField final : public Surface {
  public:
-  HeightField(Shape shape, double blur) : Surface(shape == Shape::kPlane ? 0 : blur), shape_(shape) {
+  HeightField(Shape shape, double blur)
+      : Surface(shape == Shape::kPlane ? 0 : blur), shape_(shape) {
     std::vector<Wave2> waves;
     std::vector<Hill> hills;
     if (shape == Shape::kTerrain) {
@@ -416,12 +427,18 @@ class HeightField final : public Surface {
 
 std::string_view shape_name(Shape shape) {
   switch (shape) {
-    case Shape::kSphere: return "sphere";
-    case Shape::kTorus: return "torus";
-    case Shape::kBumpyTorus: return "bumpy-torus";
-    case Shape::kTerrain: return "terrain";
-    case Shape::kPlane: return "plane";
-    case Shape::kFlatCurved: return "flat-curved";
+    case Shape::kSphere:
+      return "sphere";
+    case Shape::kTorus:
+      return "torus";
+    case Shape::kBumpyTorus:
+      return "bumpy-torus";
+    case Shape::kTerrain:
+      return "terrain";
+    case Shape::kPlane:
+      return "plane";
+    case Shape::kFlatCurved:
+      return "flat-curved";
   }
   return "?";
 }
@@ -442,13 +459,17 @@ bool shape_has_detail(Shape shape) {
   return shape == Shape::kBumpyTorus || shape == Shape::kTerrain || shape == Shape::kFlatCurved;
 }
 
-double Surface::distance(const Vec3& p) const { return std::abs(closest(p).signed_distance); }
+double Surface::distance(const Vec3& p) const {
+  return std::abs(closest(p).signed_distance);
+}
 
 double torus_bump_frequency(const TorusBump& b) {
   return std::hypot(b.m / (kTwoPi * kTorusMajor), b.n / (kTwoPi * kTorusMinor));
 }
 
-double blur_attenuation(double f, double w) { return std::exp(-2.0 * kPi * kPi * f * f * w * w); }
+double blur_attenuation(double f, double w) {
+  return std::exp(-2.0 * kPi * kPi * f * f * w * w);
+}
 
 // Bump amplitudes are 4%, 3% and 2% of the minor radius: clearly visible above 0.2% noise,
 // with curvature radii (>= ~0.1) large enough for unambiguous closest points.
@@ -473,12 +494,16 @@ const std::vector<Wave2>& flat_curved_waves() {
 
 std::unique_ptr<Surface> make_shape(Shape shape, double blur_model_units) {
   switch (shape) {
-    case Shape::kSphere: return std::make_unique<Sphere>();
-    case Shape::kTorus: return std::make_unique<Torus>(false, 0.0);
-    case Shape::kBumpyTorus: return std::make_unique<Torus>(true, blur_model_units);
+    case Shape::kSphere:
+      return std::make_unique<Sphere>();
+    case Shape::kTorus:
+      return std::make_unique<Torus>(false, 0.0);
+    case Shape::kBumpyTorus:
+      return std::make_unique<Torus>(true, blur_model_units);
     case Shape::kTerrain:
     case Shape::kPlane:
-    case Shape::kFlatCurved: return std::make_unique<HeightField>(shape, blur_model_units);
+    case Shape::kFlatCurved:
+      return std::make_unique<HeightField>(shape, blur_model_units);
   }
   return nullptr;
 }

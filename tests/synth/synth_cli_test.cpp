@@ -49,8 +49,9 @@ class SynthCli : public ::testing::Test {
 };
 
 TEST_F(SynthCli, GenerateIsDeterministicAndCarriesItsParameters) {
-  const std::string args = "generate --shape terrain --points 30k --noise 0.003 --colors "
-                           "--intensity --seed 9 -q --out ";
+  const std::string args =
+      "generate --shape terrain --points 30k --noise 0.003 --colors "
+      "--intensity --seed 9 -q --out ";
   ASSERT_EQ(run(args + path("a.ply")).code, 0);
   ASSERT_EQ(run(args + path("b.ply")).code, 0);
   const std::string a = slurp(path("a.ply")), b = slurp(path("b.ply"));
@@ -69,10 +70,11 @@ TEST_F(SynthCli, GenerateIsDeterministicAndCarriesItsParameters) {
 }
 
 TEST_F(SynthCli, CompareMeasuresAgainstTheTruth) {
-  ASSERT_EQ(run("generate --shape bumpy-torus --points 40k --noise 0.002 -q --out " +
-                path("noisy.ply")).code, 0);
-  ASSERT_EQ(run("generate --shape bumpy-torus --points 40k -q --out " + path("clean.ply")).code,
-            0);
+  ASSERT_EQ(
+      run("generate --shape bumpy-torus --points 40k --noise 0.002 -q --out " + path("noisy.ply"))
+          .code,
+      0);
+  ASSERT_EQ(run("generate --shape bumpy-torus --points 40k -q --out " + path("clean.ply")).code, 0);
   // Noisy against clean: the truth comes from A's comment (B's says the same surface).
   CliRun r = run("compare " + path("noisy.ply") + " " + path("clean.ply") + " --json");
   ASSERT_EQ(r.code, 0) << r.out;
@@ -105,8 +107,9 @@ TEST_F(SynthCli, CompareMeasuresAgainstTheTruth) {
 }
 
 TEST_F(SynthCli, BlurredInputIsMeasuredAgainstBothSurfaces) {
-  ASSERT_EQ(run("generate --shape terrain --points 20k --blur 0.01 -q --out " +
-                path("blur.ply")).code, 0);
+  ASSERT_EQ(
+      run("generate --shape terrain --points 20k --blur 0.01 -q --out " + path("blur.ply")).code,
+      0);
   const CliRun r = run("compare " + path("blur.ply") + " --truth " + path("blur.ply") + " --json");
   ASSERT_EQ(r.code, 0);
   const auto j = nlohmann::json::parse(r.out);

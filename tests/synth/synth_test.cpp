@@ -18,7 +18,9 @@ namespace {
 
 constexpr double kPi = std::numbers::pi;
 
-Vec3 pos(const Point& q) { return {q.p[0], q.p[1], q.p[2]}; }
+Vec3 pos(const Point& q) {
+  return {q.p[0], q.p[1], q.p[2]};
+}
 
 GenerateParams params_for(Shape s, uint64_t n, double noise = 0, double blur = 0,
                           uint64_t seed = 1) {
@@ -79,8 +81,8 @@ TEST_P(EveryShape, DistanceRecoversKnownOffsets) {
     const auto c = surface->closest(moved);
     ASSERT_TRUE(c.converged);
     worst_d = std::max(worst_d, std::abs(c.signed_distance - off));
-    worst_p = std::max(worst_p, std::hypot(c.point[0] - q.p[0], c.point[1] - q.p[1],
-                                           c.point[2] - q.p[2]));
+    worst_p = std::max(worst_p,
+                       std::hypot(c.point[0] - q.p[0], c.point[1] - q.p[1], c.point[2] - q.p[2]));
     const double n[3] = {q.n[0], q.n[1], q.n[2]};
     worst_n = std::max(worst_n, angle_deg(n, surface->normal_at_closest(moved).data()));
     EXPECT_NEAR(surface->distance(moved), std::abs(off), 1e-6 * diag);
@@ -220,9 +222,8 @@ TEST(Generate, SamplingIsUniformByArea) {
     double chi2 = 0;
     for (int b = 0; b < bands; ++b) {
       const double p0 = b * 2 * kPi / bands, p1 = (b + 1) * 2 * kPi / bands;
-      const double share =
-          (kTorusMajor * (p1 - p0) + kTorusMinor * (std::sin(p1) - std::sin(p0))) /
-          (2 * kPi * kTorusMajor);
+      const double share = (kTorusMajor * (p1 - p0) + kTorusMinor * (std::sin(p1) - std::sin(p0))) /
+                           (2 * kPi * kTorusMajor);
       chi2 += (counts[b] - n * share) * (counts[b] - n * share) / (n * share);
     }
     EXPECT_LT(chi2, 31.3);  // 11 degrees of freedom
@@ -259,8 +260,7 @@ TEST(Generate, CommentRoundTrips) {
   auto p = params_for(Shape::kFlatCurved, 2000000, 0.0023, 0.0007, 123456789012345ull);
   p.colors = true;
   const std::string line = generator_comment(p);
-  EXPECT_EQ(line.rfind("specstream-generate shape=flat-curved points=2000000 noise=0.0023", 0),
-            0u);
+  EXPECT_EQ(line.rfind("specstream-generate shape=flat-curved points=2000000 noise=0.0023", 0), 0u);
   auto back = parse_generator_comment({"other", line});
   ASSERT_TRUE(back.has_value());
   EXPECT_EQ(*back, p);
@@ -269,10 +269,8 @@ TEST(Generate, CommentRoundTrips) {
   EXPECT_EQ(*back, p);
   EXPECT_FALSE(parse_generator_comment({"specstream-generated-by-someone", "x"}).has_value());
   EXPECT_FALSE(parse_generator_comment({}).has_value());
-  EXPECT_THROW(parse_generator_comment({"specstream-generate shape=cube points=3"}),
-               FormatError);
-  EXPECT_THROW(parse_generator_comment({"specstream-generate shape=sphere points=x"}),
-               FormatError);
+  EXPECT_THROW(parse_generator_comment({"specstream-generate shape=cube points=3"}), FormatError);
+  EXPECT_THROW(parse_generator_comment({"specstream-generate shape=sphere points=x"}), FormatError);
   EXPECT_THROW(parse_generator_comment({"specstream-generate shape=sphere"}), FormatError);
 }
 
@@ -289,16 +287,17 @@ TEST(Generate, RejectsBadParameters) {
 TEST(Nearest, MatchesBruteForce) {
   Rng rng(5);
   std::vector<std::array<double, 3>> pts;
-  for (int i = 0; i < 3000; ++i)
-    pts.push_back({rng.uniform(), rng.uniform(), rng.uniform() * 0.1});
+  for (int i = 0; i < 3000; ++i) pts.push_back({rng.uniform(), rng.uniform(), rng.uniform() * 0.1});
   // Duplicates and grid coordinates make ties and split-value collisions.
   for (int i = 0; i < 500; ++i) pts.push_back(pts[i * 3]);
   for (int i = 0; i < 500; ++i)
     pts.push_back({std::floor(rng.uniform() * 4) / 4, std::floor(rng.uniform() * 4) / 4, 0});
   const KdTree tree(pts);
   for (int qi = 0; qi < 2000; ++qi) {
-    std::array<double, 3> q = qi % 4 == 0 ? pts[qi] : std::array<double, 3>{
-        rng.uniform(-0.2, 1.2), rng.uniform(-0.2, 1.2), rng.uniform(-0.1, 0.2)};
+    std::array<double, 3> q =
+        qi % 4 == 0 ? pts[qi]
+                    : std::array<double, 3>{rng.uniform(-0.2, 1.2), rng.uniform(-0.2, 1.2),
+                                            rng.uniform(-0.1, 0.2)};
     if (qi % 7 == 0) q = {std::floor(rng.uniform() * 8) / 8, std::floor(rng.uniform() * 8) / 8, 0};
     size_t best = 0;
     double bd = 1e300;

@@ -36,13 +36,18 @@ struct CloudSummary {
 };
 
 nlohmann::json summary_json(const CloudSummary& s) {
-  return {{"path", s.path}, {"points", s.points}, {"dropped", s.dropped}, {"normals", s.normals},
+  return {{"path", s.path},
+          {"points", s.points},
+          {"dropped", s.dropped},
+          {"normals", s.normals},
           {"diagonal", s.box.diagonal()}};
 }
 
 nlohmann::json error_json(const synth::SurfaceError& e, double diag, bool signed_distance) {
-  nlohmann::json d = {{"count", e.distance.count}, {"rms", e.distance.rms},
-                      {"mean", e.distance.mean},   {"max", e.distance.max},
+  nlohmann::json d = {{"count", e.distance.count},
+                      {"rms", e.distance.rms},
+                      {"mean", e.distance.mean},
+                      {"max", e.distance.max},
                       {"rms_rel", diag > 0 ? e.distance.rms / diag : 0.0},
                       {"max_rel", diag > 0 ? e.distance.max / diag : 0.0}};
   if (signed_distance) d["mean_signed"] = e.distance.mean_signed;
@@ -102,7 +107,8 @@ void run_compare(const CompareOptions& o) {
     auto r = io::open_point_reader(o.truth);
     truth = truth_from(r->info());
     if (!truth)
-      throw Error("'" + o.truth + "' carries no 'specstream-generate' comment, so its true "
+      throw Error("'" + o.truth +
+                  "' carries no 'specstream-generate' comment, so its true "
                   "surface is unknown");
     truth_source = o.truth;
   }
@@ -171,8 +177,8 @@ void run_compare(const CompareOptions& o) {
     j["b"] = o.b.empty() ? nlohmann::json(nullptr) : summary_json(sb);
     j["diagonal"] = diag;
     j["diagonal_source"] = diag_source;
-    j["cloud_to_cloud"] = ref.size() > 0 ? error_json(c2c.result(), diag, false)
-                                         : nlohmann::json(nullptr);
+    j["cloud_to_cloud"] =
+        ref.size() > 0 ? error_json(c2c.result(), diag, false) : nlohmann::json(nullptr);
     if (truth) {
       j["truth"] = error_json(vs_truth.result(), diag, true);
       j["truth"]["source"] = truth_source;
@@ -189,7 +195,8 @@ void run_compare(const CompareOptions& o) {
   auto describe = [](const char* tag, const CloudSummary& s) {
     std::printf("%s  %s: %llu points%s", tag, s.path.c_str(),
                 static_cast<unsigned long long>(s.points), s.normals ? ", normals" : "");
-    if (s.dropped) std::printf(", %llu invalid dropped", static_cast<unsigned long long>(s.dropped));
+    if (s.dropped)
+      std::printf(", %llu invalid dropped", static_cast<unsigned long long>(s.dropped));
     std::printf("\n");
   };
   describe("A", sa);
@@ -199,8 +206,8 @@ void run_compare(const CompareOptions& o) {
                 truth_source.c_str());
   std::printf("diagonal %.6g (%s)\n\n", diag,
               diag_source == "truth" ? "true surface bounding box"
-                                     : diag_source == "b" ? "bounding box of B"
-                                                          : "bounding box of A");
+              : diag_source == "b"   ? "bounding box of B"
+                                     : "bounding box of A");
   std::printf("  %-24s %12s %12s %12s %11s %12s\n", "distance", "rms", "mean", "max", "rms/diag",
               truth ? "mean signed" : "");
   if (ref.size() > 0) print_distance_row("A -> nearest of B", c2c.result(), diag, false);
@@ -217,9 +224,10 @@ void run_compare(const CompareOptions& o) {
     if (blurred_surface) print_angle_row("A vs blurred normals", vs_blurred.result());
   }
   if (truth && vs_truth.result().unconverged > 0)
-    std::printf("\nwarning: %llu closest-point iterations did not converge (points far from "
-                "the surface)\n",
-                static_cast<unsigned long long>(vs_truth.result().unconverged));
+    std::printf(
+        "\nwarning: %llu closest-point iterations did not converge (points far from "
+        "the surface)\n",
+        static_cast<unsigned long long>(vs_truth.result().unconverged));
 }
 
 CommandRegistration reg("compare", 90, [](CLI::App& app) {

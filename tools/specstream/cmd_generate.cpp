@@ -56,18 +56,16 @@ void run_generate(const GenerateOptions& o) {
   wo.comments.push_back(synth::generator_comment(p));
   const auto t0 = std::chrono::steady_clock::now();
   auto writer = io::create_point_writer(o.out, wo, p.points);
-  synth::generate(p, [&](std::span<const Point> batch) { writer->write(batch.data(), batch.size()); });
+  synth::generate(p, [&](std::span<const Point> b) { writer->write(b.data(), b.size()); });
   writer->commit();
-  const double secs =
-      std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  const double secs = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
   if (!quiet) {
     const double diag = synth::make_true_surface(p)->diagonal();
     std::fprintf(stderr,
                  "generated %llu points of %s (diagonal %.4g, noise sigma %.4g, blur width %.4g "
                  "model units) -> %s in %.2f s (%.2f M points/s)\n",
-                 static_cast<unsigned long long>(p.points), o.shape.c_str(), diag,
-                 p.noise * diag, p.blur * diag, o.out.c_str(), secs,
-                 secs > 0 ? p.points / secs / 1e6 : 0.0);
+                 static_cast<unsigned long long>(p.points), o.shape.c_str(), diag, p.noise * diag,
+                 p.blur * diag, o.out.c_str(), secs, secs > 0 ? p.points / secs / 1e6 : 0.0);
   }
 }
 
@@ -80,8 +78,7 @@ CommandRegistration reg("generate", 10, [](CLI::App& app) {
   sub->add_option("--shape", o->shape, "Surface to sample")
       ->check(CLI::IsMember(names))
       ->capture_default_str();
-  sub->add_option("--points", o->points, "Number of points (e.g. 2M, 500k)")
-      ->capture_default_str();
+  sub->add_option("--points", o->points, "Number of points (e.g. 2M, 500k)")->capture_default_str();
   sub->add_option("--noise", o->noise,
                   "Gaussian noise along the exact normal: sigma relative to the bounding-box "
                   "diagonal (0.002 = 0.2%)")

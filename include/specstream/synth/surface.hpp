@@ -41,8 +41,8 @@ std::optional<Shape> parse_shape(std::string_view name);
 const std::vector<Shape>& all_shapes();
 
 struct ClosestPoint {
-  Vec3 point{};       // closest point on the surface
-  Vec3 normal{};      // exact unit normal there (the surface's outward / upward orientation)
+  Vec3 point{};   // closest point on the surface
+  Vec3 normal{};  // exact unit normal there (the surface's outward / upward orientation)
   double signed_distance = 0;  // (p - point) . normal
   bool converged = true;       // false if the iteration hit its limit (reported, never hidden)
 };
