@@ -623,23 +623,30 @@ TEST(StoreFaults, FailedWriteFsyncRenameLeavesNothing) {
               (unsigned long long)counts[2]);
 }
 
-// Run with --gtest_also_run_disabled_tests: throughput on 20 M generated points.
+// Run with --gtest_also_run_disabled_tests: throughput on 20 M generated points, with and
+// without the byte shuffle.
 TEST(StoreBenchmark, DISABLED_Throughput20M) {
   const size_t n = 20'000'000, batch = 1 << 20;
   const auto pts = make_scan(batch, 0.002);
-  const std::string dir = fresh("bench");
-  auto t0 = std::chrono::steady_clock::now();
-  StoreWriter w(dir, kAttrNormal | kAttrColor);
-  for (size_t i = 0; i < n; i += batch) w.append(pts.data(), std::min(batch, n - i));
-  const WriteSummary s = w.commit();
-  auto t1 = std::chrono::steady_clock::now();
-  StoreReader r(dir);
-  double sum = 0;
-  r.for_each_chunk([&](const ChunkView& v) { sum += v.points[v.size - 1].p[0]; });
-  auto t2 = std::chrono::steady_clock::now();
-  const double tw = std::chrono::duration<double>(t1 - t0).count();
-  const double tr = std::chrono::duration<double>(t2 - t1).count();
-  std::printf("[ metric ] append+commit %.1f M points/s (%.2f s), ratio %.2f; sequential read "
-              "%.1f M points/s (%.2f s) [%g]\n",
-              n / tw / 1e6, tw, double(s.raw_bytes) / s.compressed_bytes, n / tr / 1e6, tr, sum);
+  for (bool shuffle : {true, false}) {
+    const std::string dir = fresh("bench");
+    auto t0 = std::chrono::steady_clock::now();
+    WriterOptions opt;
+    opt.shuffle = shuffle;
+    StoreWriter w(dir, kAttrNormal | kAttrColor, opt);
+    for (size_t i = 0; i < n; i += batch) w.append(pts.data(), std::min(batch, n - i));
+    const WriteSummary s = w.commit();
+    auto t1 = std::chrono::steady_clock::now();
+    StoreReader r(dir);
+    double sum = 0;
+    r.for_each_chunk([&](const ChunkView& v) { sum += v.points[v.size - 1].p[0]; });
+    auto t2 = std::chrono::steady_clock::now();
+    const double tw = std::chrono::duration<double>(t1 - t0).count();
+    const double tr = std::chrono::duration<double>(t2 - t1).count();
+    std::printf("[ metric ] shuffle %d: append+commit %.1f M points/s (%.2f s), ratio %.2f; "
+                "sequential read %.1f M points/s (%.2f s) [%g]\n",
+                int(shuffle), n / tw / 1e6, tw, double(s.raw_bytes) / s.compressed_bytes,
+                n / tr / 1e6, tr, sum);
+    fs::remove_all(dir);
+  }
 }

@@ -62,8 +62,8 @@ uint64_t chunk_seed(uint64_t store_id, uint64_t chunk_id);
 // ---- writer ------------------------------------------------------------------------------
 struct WriterOptions {
   uint32_t chunk_points = kDefaultChunkPoints;
-  // Byte-plane shuffle of the float arrays before LZ4 (flag in the manifest). Measured on
-  // scanned surfaces it gains about 1.3-1.5x in ratio for ~10% of the compression time.
+  // Byte-plane shuffle of the float arrays before LZ4 (flag in the manifest). Measured on a
+  // scan-ordered surface: ratio 1.66 -> 2.83 and faster overall (less for LZ4 to emit/write).
   bool shuffle = true;
   // 0: derive deterministically from the content (xxHash64 of chunk 0's raw bytes), so the
   // same input gives a byte-identical store. Pass a job fingerprint to make it distinct.
