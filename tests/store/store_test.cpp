@@ -2,10 +2,12 @@
 // boundaries, the LRU bound, determinism, and that every kind of damage (bit flips,
 // truncations, swapped and foreign chunks, failed writes) is a clear error.
 #include <gtest/gtest.h>
+#include <tbb/parallel_for.h>
 #include <tbb/task_arena.h>
 #include <fcntl.h>
 #include <unistd.h>
 
+#include <atomic>
 #include <chrono>
 #include <cmath>
 #include <cstdio>
@@ -309,6 +311,32 @@ TEST(StoreCache, LruBoundRespected) {
   EXPECT_EQ(tiny.cache_stats().bytes, 0u);
 }
 
+TEST(StoreCache, ConcurrentReadersSeeCorrectChunks) {
+  const auto pts = make_points(40 * 500, 21);
+  const std::string dir = fresh("concurrent");
+  WriterOptions opt;
+  opt.chunk_points = 500;
+  write_store(dir, pts, kAll, opt);
+  DecodedChunk probe;
+  probe.points.resize(500);
+  const uint64_t limit = probe.bytes() * 5;  // constant eviction under contention
+  StoreReader r(dir, ReaderOptions{limit});
+  std::atomic<int> bad{0};
+  tbb::task_arena arena(4);
+  arena.execute([&] {
+    tbb::parallel_for(0, 4000, [&](int t) {
+      const uint64_t i = (uint64_t(t) * 2654435761u) % 40;
+      auto c = r.chunk(i);
+      const Point& a = c->points[uint64_t(t) % 500];
+      const Point& b = pts[i * 500 + uint64_t(t) % 500];
+      if (a.n[0] != b.n[0] || a.rgb[1] != b.rgb[1] || std::fabs(a.p[2] - b.p[2]) > 1e-6) ++bad;
+    });
+  });
+  EXPECT_EQ(bad.load(), 0);
+  EXPECT_LE(r.cache_stats().peak_bytes, limit);
+  EXPECT_EQ(r.cache_stats().hits + r.cache_stats().misses, 4000u);
+}
+
 TEST(StoreWriter, DeterministicWhateverThreadsAndBatches) {
   const auto pts = make_points(30000, 9);
   std::vector<uint8_t> ref_points, ref_manifest;
@@ -436,6 +464,24 @@ TEST_F(StoreIntegrity, EveryRandomBitFlipIsDetected) {
               by_read, by_verify);
   EXPECT_EQ(by_read, tried);
   EXPECT_EQ(by_verify, tried);
+}
+
+TEST_F(StoreIntegrity, EveryZeroedPageIsDetected) {
+  int blocks = 0;
+  for (int file = 0; file < 2; ++file) {
+    const std::string name = file == 0 ? "points.bin" : "manifest.bin";
+    const std::vector<uint8_t>& orig = file == 0 ? points_ : manifest_;
+    for (size_t at = 0; at < orig.size(); at += 4096) {
+      std::vector<uint8_t> bytes = orig;
+      std::fill(bytes.begin() + long(at), bytes.begin() + long(std::min(at + 4096, bytes.size())), 0);
+      spit(dir_ + "/" + name, bytes);
+      ++blocks;
+      EXPECT_FALSE(read_everything(dir_).empty()) << name << " block at " << at;
+      EXPECT_FALSE(verify_everything(dir_).empty()) << name << " block at " << at;
+      spit(dir_ + "/" + name, orig);
+    }
+  }
+  std::printf("[ metric ] zeroed 4 KiB blocks: %d, all detected\n", blocks);
 }
 
 TEST_F(StoreIntegrity, VerifyReportsEveryDamagedChunk) {
