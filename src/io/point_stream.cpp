@@ -22,7 +22,7 @@ std::string format_from_extension(const std::string& path) {
   const size_t dot = path.find_last_of('.');
   if (dot == std::string::npos || (slash != std::string::npos && dot < slash)) return "";
   const std::string ext = lower(path.substr(dot + 1));
-  if (ext == "ply" || ext == "xyz" || ext == "pts" || ext == "txt" || ext == "csv" ||
+  if (ext == "ply" || ext == "xyz" || ext == "pts" || ext == "txt" || ext == "csv" || ext == "pwn" ||
       ext == "off")
     return ext;
   return "";
@@ -39,7 +39,7 @@ std::unique_ptr<PointReader> open_point_reader(std::unique_ptr<fileio::ByteSourc
   auto in = std::make_unique<detail::InputBuffer>(std::move(source), options.buffer_bytes);
   std::string hint = lower(format_hint);
   if (!hint.empty() && hint.front() == '.') hint.erase(0, 1);
-  if (hint != "ply" && hint != "xyz" && hint != "pts" && hint != "txt" && hint != "csv" &&
+  if (hint != "ply" && hint != "xyz" && hint != "pts" && hint != "txt" && hint != "csv" && hint != "pwn" &&
       hint != "off")
     hint = format_from_extension(hint);
   const size_t avail = in->fill(64);

@@ -41,18 +41,22 @@ double mean_spacing(std::span<const Eigen::Vector3d> uvh, const sda::Rect2& box,
   if (n == 0) return 1e-9;
   if (!(area > 0)) return std::max(1e-9, std::max(box.width(), box.height()) / n);
   const double cell = std::sqrt(4.0 * area / n);
-  const int cu = std::max(1, int(std::ceil(box.width() / cell)));
-  const int cv = std::max(1, int(std::ceil(box.height() / cell)));
+  // At most ~n/4 counting cells, whatever the box's aspect ratio.
+  const double max_cells = std::max(1.0, n / 4.0);
+  int cu = std::max(1, int(std::min(max_cells, std::ceil(box.width() / cell))));
+  int cv = std::max(1, int(std::min(max_cells, std::ceil(box.height() / cell))));
+  while (double(cu) * cv > max_cells && (cu > 1 || cv > 1)) (cu >= cv ? cu : cv) = ((cu >= cv ? cu : cv) + 1) / 2;
+  const double cw = box.width() / cu, ch = box.height() / cv;
   occupancy.assign(size_t(cu) * cv, 0);
   size_t occupied = 0;
   for (const auto& p : uvh) {
-    const int i = std::clamp(int((p.x() - box.u0) / cell), 0, cu - 1);
-    const int j = std::clamp(int((p.y() - box.v0) / cell), 0, cv - 1);
+    const int i = std::clamp(int((p.x() - box.u0) / cw), 0, cu - 1);
+    const int j = std::clamp(int((p.y() - box.v0) / ch), 0, cv - 1);
     uint8_t& o = occupancy[size_t(j) * cu + i];
     occupied += !o;
     o = 1;
   }
-  return std::sqrt(std::min(area, occupied * cell * cell) / n);
+  return std::sqrt(std::min(area, occupied * cw * ch) / n);
 }
 
 // Runs body(patch_id) over all patches in parallel, one patch per task.
@@ -90,6 +94,15 @@ SpectralModel SpectralModel::build(std::span<const Point> points, const Spectral
     s.world.clear();
     for (uint32_t i : patch.points) s.world.push_back(pos(points[i]));
     out.frame = sda::make_patch_frame(patch.cone.axis, s.world, out.interior);
+    // A patch whose points are (nearly) collinear, e.g. one scan line, has a degenerate box;
+    // give its short side at least the spacing along the long side so grids stay sane.
+    {
+      const double w = out.interior.width(), h = out.interior.height();
+      const double min_side = std::max(1e-9 * std::max(1.0, std::max(w, h)),
+                                       std::max(w, h) / std::max<size_t>(1, patch.points.size()));
+      if (w < min_side) out.interior.u0 -= 0.5 * (min_side - w), out.interior.u1 = out.interior.u0 + min_side;
+      if (h < min_side) out.interior.v0 -= 0.5 * (min_side - h), out.interior.v1 = out.interior.v0 + min_side;
+    }
     out.extended = sda::grow_box(out.interior, params.overlap);
     s.uvh.clear();
     for (const auto& w : s.world) s.uvh.push_back(out.frame.to_local(w));

@@ -137,12 +137,22 @@ void FftEngine::forward(const sda::HeightGrid& grid, Spectrum& out, Boundary bou
   out.du = grid.du;
   out.dv = grid.dv;
   out.boundary = boundary;
-  out.trend[0] = out.trend[1] = out.trend[2] = 0;
+  for (double& t : out.trend) t = 0;
   if (is_detrend(boundary)) {
-    // Least-squares plane in centred index coordinates: on a full grid the three basis
-    // functions 1, x, y are orthogonal, so the fit is three independent sums.
+    // Least-squares quadric in centred index coordinates. On a full grid the basis functions
+    // 1, x, y, x^2 - <x^2>, xy, y^2 - <y^2> are mutually orthogonal, so the fit is six
+    // independent sums. Removing the quadric (not just a plane) takes the patch's bending out
+    // of the spectrum: what is transformed and filtered is the detail on the curved base
+    // shape, so restoring filters never amplify the base curvature and the mirror extension
+    // has smaller slope kinks at the edges.
     const double cx = 0.5 * (nu - 1), cy = 0.5 * (nv - 1);
-    double s0 = 0, sx = 0, sy = 0, xx = 0, yy = 0;
+    double mx2 = 0, my2 = 0;
+    for (int i = 0; i < nu; ++i) mx2 += (i - cx) * (i - cx);
+    for (int j = 0; j < nv; ++j) my2 += (j - cy) * (j - cy);
+    mx2 /= nu;
+    my2 /= nv;
+    double s0 = 0, sx = 0, sy = 0, sxx = 0, sxy = 0, syy = 0;
+    double nxx = 0, nyy = 0, nxy = 0, qxx = 0, qyy = 0;
     for (int j = 0; j < nv; ++j) {
       const double y = j - cy;
       for (int i = 0; i < nu; ++i) {
@@ -150,15 +160,24 @@ void FftEngine::forward(const sda::HeightGrid& grid, Spectrum& out, Boundary bou
         s0 += h;
         sx += x * h;
         sy += y * h;
+        sxx += (x * x - mx2) * h;
+        sxy += x * y * h;
+        syy += (y * y - my2) * h;
+        nxx += x * x;
+        nyy += y * y;
+        nxy += x * x * y * y;
+        qxx += (x * x - mx2) * (x * x - mx2);
+        qyy += (y * y - my2) * (y * y - my2);
       }
     }
-    for (int i = 0; i < nu; ++i) xx += (i - cx) * (i - cx);
-    for (int j = 0; j < nv; ++j) yy += (j - cy) * (j - cy);
-    xx *= nv;
-    yy *= nu;
     out.trend[0] = s0 / (double(nu) * nv);
-    out.trend[1] = xx > 0 ? sx / xx : 0.0;
-    out.trend[2] = yy > 0 ? sy / yy : 0.0;
+    out.trend[1] = nxx > 0 ? sx / nxx : 0.0;
+    out.trend[2] = nyy > 0 ? sy / nyy : 0.0;
+    out.trend[3] = qxx > 1e-12 ? sxx / qxx : 0.0;
+    out.trend[4] = nxy > 0 ? sxy / nxy : 0.0;
+    out.trend[5] = qyy > 1e-12 ? syy / qyy : 0.0;
+    out.trend_mx2 = mx2;
+    out.trend_my2 = my2;
   }
   const int tu = is_mirror(boundary) ? 2 * nu : nu;
   const int tv = is_mirror(boundary) ? 2 * nv : nv;
@@ -172,12 +191,11 @@ void FftEngine::forward(const sda::HeightGrid& grid, Spectrum& out, Boundary bou
   const double cx = 0.5 * (nu - 1), cy = 0.5 * (nv - 1);
   for (int j = 0; j < tv; ++j) {
     const int js = j < nv ? j : 2 * nv - 1 - j;  // half-sample mirror about the box edge
-    const double tj = out.trend[0] + out.trend[2] * (js - cy);
     float* row = buf.real + size_t(j) * tu;
     const float* src = grid.h.data() + size_t(js) * nu;
     for (int i = 0; i < tu; ++i) {
       const int is = i < nu ? i : 2 * nu - 1 - i;
-      row[i] = float(src[is] - (tj + out.trend[1] * (is - cx)));
+      row[i] = float(src[is] - out.trend_at(is - cx, js - cy));
     }
   }
   fftwf_execute_dft_r2c(plans.r2c, buf.real, buf.cplx);
@@ -209,11 +227,9 @@ void FftEngine::inverse(const Spectrum& in, sda::HeightGrid& grid) {
   const double scale = 1.0 / (double(tu) * tv);
   const double cx = 0.5 * (nu - 1), cy = 0.5 * (nv - 1);
   for (int j = 0; j < nv; ++j) {
-    const double tj = in.trend[0] + in.trend[2] * (j - cy);
     const float* row = buf.real + size_t(j) * tu;
     float* dst = grid.h.data() + size_t(j) * nu;
-    for (int i = 0; i < nu; ++i)
-      dst[i] = float(row[i] * scale + tj + in.trend[1] * (i - cx));
+    for (int i = 0; i < nu; ++i) dst[i] = float(row[i] * scale + in.trend_at(i - cx, j - cy));
   }
 }
 

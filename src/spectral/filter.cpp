@@ -31,7 +31,7 @@ std::string filter_syntax_help() {
          "                                  (default 1s, 0 = denoise only) under noise of sigma N\n"
          "                                  (default auto: from\n"
          "                                  the highest-frequency annulus); gain capped at G\n"
-         "                                  (default 10)\n"
+         "                                  (default 3)\n"
          "Units: lengths (L, S, N) are model units, or Ks = K times the patch's mean point\n"
          "spacing (4s). Frequencies (F) are cycles per model unit, or K/s = K cycles per spacing\n"
          "(0.25/s == wavelength=4s).\n"

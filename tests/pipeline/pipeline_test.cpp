@@ -3,6 +3,7 @@
 #include <gtest/gtest.h>
 #include <tbb/global_control.h>
 
+#include <algorithm>
 #include <cmath>
 #include <cstring>
 
@@ -207,13 +208,25 @@ TEST(Pipeline, OutputBarelyDependsOnTheLayout) {
   auto out_a = run(model_a, noisy, "gaussian");
   auto out_b = run(model_b, noisy, "gaussian");
   double se = 0;
-  for (size_t i = 0; i < noisy.size(); ++i)
-    for (int k = 0; k < 3; ++k) se += (out_a[i].p[k] - out_b[i].p[k]) * (out_a[i].p[k] - out_b[i].p[k]);
+  std::vector<double> diffs(noisy.size());
+  for (size_t i = 0; i < noisy.size(); ++i) {
+    // Each output point is its home patch's surface evaluated along that patch's axis, so two
+    // layouts put the same point at slightly different places along the same surface. What
+    // matters is the distance between the surfaces: the difference along the normal.
+    double d = 0;
+    for (int k = 0; k < 3; ++k) d += (out_a[i].p[k] - out_b[i].p[k]) * out_b[i].n[k];
+    se += d * d;
+    diffs[i] = std::abs(d);
+  }
+  std::sort(diffs.begin(), diffs.end());
+  std::printf("[ figure ] layout difference percentiles: 50%% %.2e, 90%% %.2e, 99%% %.2e, max %.2e\n",
+              diffs[diffs.size() / 2], diffs[diffs.size() * 9 / 10], diffs[diffs.size() * 99 / 100],
+              diffs.back());
   const double rms = std::sqrt(se / noisy.size());
   const double sigma = sigma_rel * diagonal(noisy);
-  std::printf("[ figure ] layout invariance: %u vs %u patches, RMS difference %.3e = %.2f of "
+  std::printf("[ figure ] layout invariance: %u vs %u patches, RMS surface difference %.3e = %.2f of "
               "the noise sigma\n", model_a.stats().patches, model_b.stats().patches, rms,
               rms / sigma);
   EXPECT_NE(model_a.stats().patches, model_b.stats().patches);
-  EXPECT_LT(rms, 0.35 * sigma);
+  EXPECT_LT(rms, 0.15 * sigma);
 }

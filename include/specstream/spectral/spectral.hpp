@@ -28,7 +28,7 @@ namespace specstream::spectral {
 // How forward() treats the non-periodic grid. Stored in the Spectrum; inverse() undoes it.
 enum class Boundary : uint8_t {
   kPeriodic = 0,       // plain DFT of the grid as it is (for periodic test signals)
-  kDetrend = 1,        // remove a least-squares plane, DFT of the residual
+  kDetrend = 1,        // remove a least-squares quadric, DFT of the residual
   kMirror = 2,         // DFT of the 2N x 2M half-sample mirror extension
   kDetrendMirror = 3,  // both (default: lowest border error, see docs/filters.md)
 };
@@ -44,9 +44,15 @@ struct Spectrum {
   int grid_nu = 0, grid_nv = 0;
   double u0 = 0, v0 = 0, du = 1, dv = 1;
   Boundary boundary = Boundary::kPeriodic;
-  // Removed plane, in node-index units about the grid centre:
-  //   h_trend(i, j) = trend[0] + trend[1] * (i - (grid_nu-1)/2) + trend[2] * (j - (grid_nv-1)/2)
-  double trend[3] = {0, 0, 0};
+  // Removed least-squares quadric, in node-index units x = i - (grid_nu-1)/2,
+  // y = j - (grid_nv-1)/2 about the grid centre:
+  //   h_trend = t0 + t1 x + t2 y + t3 (x^2 - mx2) + t4 x y + t5 (y^2 - my2)
+  double trend[6] = {0, 0, 0, 0, 0, 0};
+  double trend_mx2 = 0, trend_my2 = 0;
+  double trend_at(double x, double y) const {
+    return trend[0] + trend[1] * x + trend[2] * y + trend[3] * (x * x - trend_mx2) +
+           trend[4] * x * y + trend[5] * (y * y - trend_my2);
+  }
 
   int half_nu() const { return nu / 2 + 1; }
   size_t coeff_count() const { return size_t(half_nu()) * size_t(nv); }
@@ -149,7 +155,7 @@ struct FilterSpec {
   Quantity blur;
   bool noise_auto = true;
   Quantity noise;
-  double max_gain = 10;
+  double max_gain = 3;
   std::string text;  // canonical text, for reports and job parameters
 
   // Gaussian spatial sigma for a patch of this spacing (gaussian kind only).

@@ -1,0 +1,52 @@
+// Helpers for end-to-end tests that run the built `specstream` command.
+#pragma once
+
+#include <sys/wait.h>
+#include <unistd.h>
+
+#include <array>
+#include <cmath>
+#include <cstdio>
+#include <filesystem>
+#include <string>
+#include <vector>
+
+#include "specstream/io/point_stream.hpp"
+
+namespace e2e {
+
+struct CommandResult {
+  int exit_code = -1;
+  std::string output;  // stdout and stderr
+};
+
+inline CommandResult run(const std::string& args) {
+  CommandResult r;
+  const std::string cmd = std::string(SPECSTREAM_CLI) + " " + args + " 2>&1";
+  FILE* p = popen(cmd.c_str(), "r");
+  if (!p) return r;
+  std::array<char, 4096> buf;
+  size_t n;
+  while ((n = fread(buf.data(), 1, buf.size(), p)) > 0) r.output.append(buf.data(), n);
+  const int status = pclose(p);
+  r.exit_code = WIFEXITED(status) ? WEXITSTATUS(status) : 128 + WTERMSIG(status);
+  return r;
+}
+
+inline std::filesystem::path temp_dir(const std::string& name) {
+  auto d = std::filesystem::temp_directory_path() /
+           ("specstream-e2e-" + name + "-" + std::to_string(getpid()));
+  std::filesystem::remove_all(d);
+  std::filesystem::create_directories(d);
+  return d;
+}
+
+inline std::vector<specstream::Point> read_all(const std::string& path) {
+  auto reader = specstream::io::open_point_reader(path);
+  std::vector<specstream::Point> pts, batch(65536);
+  while (size_t n = reader->read(batch.data(), batch.size()))
+    pts.insert(pts.end(), batch.begin(), batch.begin() + n);
+  return pts;
+}
+
+}  // namespace e2e
