@@ -35,6 +35,10 @@ inline constexpr uint32_t kPatchRecordVersion = 1;
 inline constexpr uint32_t kMaxRecordRawBytes = 1u << 30;  // 1 GiB decoded per record
 inline constexpr int kMaxGridSide = 1 << 16;
 
+// Seed of record `id`'s checksum: binds a record to its file and its position in it. The index
+// checksum is seeded by file_id itself (docs/patch-record-format.md).
+uint64_t record_seed(uint64_t file_id, uint32_t id);
+
 // A contiguous range of the BSP-ordered point store: [begin, begin + count).
 struct PointRange {
   uint64_t begin = 0;
@@ -107,6 +111,8 @@ class PatchRecordReader {
   void read(uint32_t id, PatchRecord& out) const;  // reuses out's capacity
   uint64_t record_bytes(uint32_t id) const;        // compressed size (for cache accounting)
   uint64_t record_raw_bytes(uint32_t id) const;    // decoded (serialised) size
+  uint64_t interior_count(uint32_t id) const;      // from the index, without decoding
+  uint64_t file_bytes() const;
 
   struct Damage {
     uint32_t record;
