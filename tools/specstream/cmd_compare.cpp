@@ -103,6 +103,7 @@ void run_compare(const CompareOptions& o) {
   // Truth: --truth first, then A's own comment, then B's.
   std::optional<synth::GenerateParams> truth;
   std::string truth_source;
+  std::vector<std::string> warnings;
   if (!o.truth.empty()) {
     auto r = io::open_point_reader(o.truth);
     truth = truth_from(r->info());
@@ -121,7 +122,17 @@ void run_compare(const CompareOptions& o) {
   if (!o.b.empty()) {
     auto reader_b = io::open_point_reader(o.b);
     sb = {o.b, 0, 0, (reader_b->info().attributes & kAttrNormal) != 0, {}};
-    if (!truth && (truth = truth_from(reader_b->info()))) truth_source = o.b;
+    const auto truth_b = truth_from(reader_b->info());
+    if (!truth && truth_b) {
+      truth = truth_b;
+      truth_source = o.b;
+    } else if (truth && truth_b &&
+               (truth_b->shape != truth->shape || truth_b->blur != truth->blur)) {
+      // Same surface is what makes B's truth and A's comparable; say so when it is not.
+      warnings.push_back("'" + o.b + "' was generated from another surface (" +
+                         synth::generator_comment(*truth_b) + ") than the truth used, from '" +
+                         truth_source + "'");
+    }
     std::vector<std::array<double, 3>> pos;
     std::vector<std::array<float, 3>> nrm;
     if (reader_b->info().count) pos.reserve(*reader_b->info().count);
@@ -159,6 +170,10 @@ void run_compare(const CompareOptions& o) {
   }
   sa.dropped = reader_a->dropped_points();
   if (sa.points == 0) throw Error("'" + o.a + "' holds no points to compare");
+  if (truth && vs_truth.result().unconverged > 0)
+    warnings.push_back(std::to_string(vs_truth.result().unconverged) +
+                       " closest-point iterations did not converge (points far from the "
+                       "surface); their distances are the best found");
 
   // Relative figures use the true surface's nominal diagonal, else B's, else A's box.
   double diag = sa.box.diagonal();
@@ -188,6 +203,7 @@ void run_compare(const CompareOptions& o) {
     } else {
       j["truth"] = nullptr;
     }
+    j["warnings"] = warnings;
     std::printf("%s\n", j.dump(2).c_str());
     return;
   }
@@ -223,11 +239,7 @@ void run_compare(const CompareOptions& o) {
     if (truth) print_angle_row("A vs exact normals", vs_truth.result());
     if (blurred_surface) print_angle_row("A vs blurred normals", vs_blurred.result());
   }
-  if (truth && vs_truth.result().unconverged > 0)
-    std::printf(
-        "\nwarning: %llu closest-point iterations did not converge (points far from "
-        "the surface)\n",
-        static_cast<unsigned long long>(vs_truth.result().unconverged));
+  for (const auto& w : warnings) std::printf("\nwarning: %s\n", w.c_str());
 }
 
 CommandRegistration reg("compare", 90, [](CLI::App& app) {

@@ -65,7 +65,8 @@ void run_generate(const GenerateOptions& o) {
                  "generated %llu points of %s (diagonal %.4g, noise sigma %.4g, blur width %.4g "
                  "model units) -> %s in %.2f s (%.2f M points/s)\n",
                  static_cast<unsigned long long>(p.points), o.shape.c_str(), diag, p.noise * diag,
-                 p.blur * diag, o.out.c_str(), secs, secs > 0 ? p.points / secs / 1e6 : 0.0);
+                 synth::shape_has_detail(p.shape) ? p.blur * diag : 0.0, o.out.c_str(), secs,
+                 secs > 0 ? p.points / secs / 1e6 : 0.0);
   }
 }
 
