@@ -1,1 +1,2 @@
 specstream_add_test(test_layout SOURCES layout_test.cpp LINK specstream_layout)
+specstream_add_test(test_patch_records SOURCES patch_records_test.cpp LINK specstream_layout PkgConfig::LZ4 TBB::tbb)
