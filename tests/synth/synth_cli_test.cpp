@@ -98,6 +98,14 @@ TEST_F(SynthCli, CompareMeasuresAgainstTheTruth) {
   j = nlohmann::json::parse(r.out);
   EXPECT_TRUE(j["cloud_to_cloud"].is_null());
   EXPECT_EQ(j["truth"]["source"], path("noisy.ply"));
+  EXPECT_TRUE(j["warnings"].empty());
+  // A generated from another surface than B: measured against A's truth, with a warning.
+  ASSERT_EQ(run("generate --shape sphere --points 2000 -q --out " + path("sphere.ply")).code, 0);
+  r = run("compare " + path("sphere.ply") + " " + path("clean.ply") + " --json");
+  ASSERT_EQ(r.code, 0);
+  j = nlohmann::json::parse(r.out);
+  EXPECT_EQ(j["truth"]["params"]["shape"], "sphere");
+  EXPECT_EQ(j["warnings"].size(), 1u);
   // The table names every row.
   r = run("compare " + path("noisy.ply") + " " + path("clean.ply"));
   ASSERT_EQ(r.code, 0);
