@@ -1,1 +1,1 @@
-specstream_add_module(bsp SOURCES bsp_tree.cpp DEPENDS core geom)
+specstream_add_module(bsp SOURCES bsp_tree.cpp block_tree.cpp out_of_core.cpp DEPENDS core geom store)

@@ -1,1 +1,2 @@
 specstream_add_test(test_bsp SOURCES bsp_test.cpp LINK specstream_bsp)
+specstream_add_test(test_bsp_ooc SOURCES out_of_core_test.cpp LINK specstream_bsp specstream_store specstream_synth)
