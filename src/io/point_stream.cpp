@@ -23,7 +23,7 @@ std::string format_from_extension(const std::string& path) {
   if (dot == std::string::npos || (slash != std::string::npos && dot < slash)) return "";
   const std::string ext = lower(path.substr(dot + 1));
   if (ext == "ply" || ext == "xyz" || ext == "pts" || ext == "txt" || ext == "csv" || ext == "pwn" ||
-      ext == "off")
+      ext == "off" || ext == "las" || ext == "laz" || ext == "ptx")
     return ext;
   return "";
 }
@@ -40,7 +40,7 @@ std::unique_ptr<PointReader> open_point_reader(std::unique_ptr<fileio::ByteSourc
   std::string hint = lower(format_hint);
   if (!hint.empty() && hint.front() == '.') hint.erase(0, 1);
   if (hint != "ply" && hint != "xyz" && hint != "pts" && hint != "txt" && hint != "csv" && hint != "pwn" &&
-      hint != "off")
+      hint != "off" && hint != "las" && hint != "laz" && hint != "ptx")
     hint = format_from_extension(hint);
   const size_t avail = in->fill(64);
   if (avail == 0) throw FormatError::in_file(in->name(), "file is empty; expected a point cloud");
@@ -49,6 +49,8 @@ std::unique_ptr<PointReader> open_point_reader(std::unique_ptr<fileio::ByteSourc
     const std::string_view head(in->data(), avail);
     if (head.substr(0, 3) == "ply" && (avail == 3 || head[3] == '\n' || head[3] == '\r'))
       hint = "ply";
+    else if (head.substr(0, 4) == "LASF")
+      hint = "las";
     else {
       size_t i = 0;
       while (i < head.size() && std::isalpha(static_cast<unsigned char>(head[i]))) ++i;
@@ -64,6 +66,12 @@ std::unique_ptr<PointReader> open_point_reader(std::unique_ptr<fileio::ByteSourc
   }
   if (hint == "ply") return detail::make_ply_reader(std::move(in), options);
   if (hint == "off") return detail::make_off_reader(std::move(in), options);
+  // A .laz name, or a LAS header with the compression bit (las_reader.cpp), is refused.
+  if (hint == "laz")
+    throw FormatError::in_file(in->name(), "LAZ (compressed LAS) is not supported; expected an "
+                                           "uncompressed .las file");
+  if (hint == "las") return detail::make_las_reader(std::move(in), options);
+  if (hint == "ptx") return detail::make_ptx_reader(std::move(in), options);
   return detail::make_xyz_reader(std::move(in), options, hint == "pts");
 }
 

@@ -17,6 +17,15 @@ std::unique_ptr<PointReader> make_xyz_reader(std::unique_ptr<InputBuffer> in,
                                              const ReadOptions& options, bool pts);
 std::unique_ptr<PointReader> make_off_reader(std::unique_ptr<InputBuffer> in,
                                              const ReadOptions& options);
+// LAS 1.0-1.4, point data formats 0-3 and 6-8 (las_reader.cpp).
+std::unique_ptr<PointReader> make_las_reader(std::unique_ptr<InputBuffer> in,
+                                             const ReadOptions& options);
+// Leica PTX, ascii, any number of scans; the reader is also an io::ScanSource (ptx_reader.cpp).
+std::unique_ptr<PointReader> make_ptx_reader(std::unique_ptr<InputBuffer> in,
+                                             const ReadOptions& options);
+// LAS 1.2 writer, point data format 2 (colour) or 0 (las_writer.cpp).
+std::unique_ptr<PointWriter> make_las_writer(const std::string& path, const WriteOptions& options,
+                                             std::optional<uint64_t> count);
 
 enum class Invalid { None, Position, Normal };
 

@@ -238,8 +238,10 @@ std::unique_ptr<PointWriter> create_point_writer(const std::string& path,
   if (fmt == "xyz" || fmt == "txt") return std::make_unique<XyzWriter>(path, options, count, false, ' ');
   if (fmt == "pts") return std::make_unique<XyzWriter>(path, options, count, true, ' ');
   if (fmt == "csv") return std::make_unique<XyzWriter>(path, options, count, false, ',');
+  if (fmt == "las") return detail::make_las_writer(path, options, count);
   throw UsageError("cannot write '" + path +
-                   "': unknown output format; expected a .ply, .xyz, .pts, .txt or .csv name");
+                   "': unknown output format; expected a .ply, .xyz, .pts, .txt, .csv or .las "
+                   "name");
 }
 
 }  // namespace specstream::io

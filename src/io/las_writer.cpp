@@ -1,0 +1,213 @@
+// LAS writer: LAS 1.2, point data format 2 (with colour) or 0 (without), no VLRs.
+//
+// LAS stores integer coordinates with a scale and an offset fixed in the header, and both are
+// chosen from the bounds of the data — which are known only at the end. So the writer spools
+// the points (position, intensity, colour: 32 bytes each) to an unlinked temporary file beside
+// the output (nothing is left behind if the process dies), tracks the bounds, and on commit()
+// writes the header and encodes the spool through AtomicFile. Up to kBatch points are kept in
+// memory and never touch the spool, so small files are one pass.
+//
+// Scale: one scale for all three axes, the smallest power of ten >= extent / 2e9 and at least
+// 1e-9 (extent = the largest side of the bounding box), so every coordinate fits an int32 and
+// round-trips to within scale / 2. Offset: the minimum corner. Colours are widened to 16 bits
+// as v * 257 (so v >> 8 gives v back); intensity is rounded and clamped to 0..65535. The file
+// carries no timestamp (creation day and year are 0), so equal inputs give equal bytes.
+#include <fcntl.h>
+#include <unistd.h>
+
+#include <cmath>
+#include <cstring>
+
+#include "io/readers.hpp"
+#include "specstream/core/error.hpp"
+
+namespace specstream::io::detail {
+namespace {
+
+constexpr size_t kBatch = 65536;
+constexpr size_t kSpoolRecord = 32;
+constexpr size_t kHeaderBytes = 227;
+
+struct SpoolPoint {
+  double p[3];
+  float intensity;
+  uint8_t rgb[3];
+  uint8_t pad;
+};
+static_assert(sizeof(SpoolPoint) == kSpoolRecord);
+
+template <class T>
+char* put(char* p, T v) {
+  std::memcpy(p, &v, sizeof v);
+  return p + sizeof v;
+}
+
+class LasWriter final : public PointWriter {
+ public:
+  LasWriter(const std::string& path, const WriteOptions& options, std::optional<uint64_t> count)
+      : file_(path), count_(count), colour_(options.attributes & kAttrColor),
+        intensity_(options.attributes & kAttrIntensity) {
+    if (count && *count > UINT32_MAX)
+      throw Error("cannot write '" + path + "': a LAS 1.2 file holds at most 4294967295 points");
+    memory_.reserve(count ? std::min<uint64_t>(*count, kBatch) : 1024);
+  }
+
+  ~LasWriter() override {
+    if (spool_fd_ >= 0) ::close(spool_fd_);
+  }
+
+  void write(const Point* points, size_t n) override {
+    const std::string& path = file_.final_path();
+    if (failed_) throw Error("cannot write '" + path + "': an earlier write failed");
+    if (count_ && written_ + n > *count_)
+      throw Error("cannot write '" + path + "': more points than the " +
+                  std::to_string(*count_) + " announced");
+    if (written_ + n > UINT32_MAX)
+      throw Error("cannot write '" + path + "': a LAS 1.2 file holds at most 4294967295 points");
+    try {
+      for (size_t i = 0; i < n; ++i) {
+        const Point& q = points[i];
+        if (!finite_position(q))
+          throw Error("cannot write '" + path + "': point " + std::to_string(written_ + i) +
+                      " has a non-finite position");
+        SpoolPoint s{};
+        for (int a = 0; a < 3; ++a) {
+          s.p[a] = q.p[a];
+          lo_[a] = std::min(lo_[a], q.p[a]);
+          hi_[a] = std::max(hi_[a], q.p[a]);
+        }
+        s.intensity = q.intensity;
+        std::memcpy(s.rgb, q.rgb, 3);
+        memory_.push_back(s);
+        if (memory_.size() == kBatch) spill();
+      }
+      written_ += n;
+    } catch (...) {
+      failed_ = true;
+      throw;
+    }
+  }
+
+  void commit() override {
+    const std::string& path = file_.final_path();
+    if (failed_) throw Error("cannot commit '" + path + "': an earlier write failed");
+    if (count_ && written_ != *count_)
+      throw Error("cannot commit '" + path + "': " + std::to_string(written_) +
+                  " points were written but " + std::to_string(*count_) + " were announced");
+    try {
+      choose_scale();
+      write_header();
+      std::vector<char> out(kBatch * record_length());
+      std::vector<SpoolPoint> chunk;
+      for (uint64_t at = 0; at < spooled_; at += kBatch) {
+        const size_t k = static_cast<size_t>(std::min<uint64_t>(kBatch, spooled_ - at));
+        chunk.resize(k);
+        fileio::pread_all(spool_fd_, chunk.data(), k * kSpoolRecord, at * kSpoolRecord,
+                          spool_name_);
+        encode(chunk.data(), k, out.data());
+      }
+      encode(memory_.data(), memory_.size(), out.data());
+      file_.commit();
+    } catch (...) {
+      failed_ = true;
+      throw;
+    }
+  }
+
+ private:
+  size_t record_length() const { return colour_ ? 26 : 20; }
+
+  void spill() {
+    if (spool_fd_ < 0) {
+      // Unlinked at once: the spool lives only as long as the descriptor.
+      spool_name_ = file_.final_path() + ".spool." + std::to_string(::getpid());
+      spool_fd_ = ::open(spool_name_.c_str(), O_RDWR | O_CREAT | O_EXCL | O_CLOEXEC, 0600);
+      if (spool_fd_ < 0) throw IoError("create", spool_name_, errno);
+      ::unlink(spool_name_.c_str());
+    }
+    fileio::write_all(spool_fd_, memory_.data(), memory_.size() * kSpoolRecord, spool_name_);
+    spooled_ += memory_.size();
+    memory_.clear();
+  }
+
+  void choose_scale() {
+    if (written_ == 0) {
+      for (int a = 0; a < 3; ++a) lo_[a] = hi_[a] = 0;
+    }
+    double extent = 0;
+    for (int a = 0; a < 3; ++a) extent = std::max(extent, hi_[a] - lo_[a]);
+    int exponent = -9;
+    while (exponent < 308 && extent / std::pow(10.0, exponent) > 2e9) ++exponent;
+    scale_ = std::pow(10.0, exponent);  // the double nearest 10^exponent
+    if (!std::isfinite(extent) || !std::isfinite(scale_))
+      throw Error("cannot write '" + file_.final_path() + "': the bounding box is too large");
+  }
+
+  int32_t quantise(double v, int a) const {
+    const double q = std::nearbyint((v - lo_[a]) / scale_);
+    return static_cast<int32_t>(std::clamp(q, 0.0, double(INT32_MAX)));
+  }
+
+  void write_header() {
+    char h[kHeaderBytes] = {};
+    std::memcpy(h, "LASF", 4);
+    h[24] = 1;
+    h[25] = 2;
+    std::memcpy(h + 26, "specstream", 10);
+    const std::string software = std::string("specstream ") + SPECSTREAM_VERSION;
+    std::memcpy(h + 58, software.data(), std::min<size_t>(software.size(), 31));
+    put<uint16_t>(h + 94, kHeaderBytes);
+    put<uint32_t>(h + 96, kHeaderBytes);
+    put<uint32_t>(h + 100, 0);
+    put<uint8_t>(h + 104, colour_ ? 2 : 0);
+    put<uint16_t>(h + 105, static_cast<uint16_t>(record_length()));
+    put<uint32_t>(h + 107, static_cast<uint32_t>(written_));
+    put<uint32_t>(h + 111, static_cast<uint32_t>(written_));  // all first returns
+    for (int a = 0; a < 3; ++a) {
+      put<double>(h + 131 + 8 * a, scale_);
+      put<double>(h + 155 + 8 * a, lo_[a]);
+      // Bounds of the stored (quantised) coordinates, as readers will decode them.
+      put<double>(h + 179 + 16 * a, lo_[a] + quantise(hi_[a], a) * scale_);
+      put<double>(h + 187 + 16 * a, lo_[a]);
+    }
+    file_.write(h, sizeof h);
+  }
+
+  void encode(const SpoolPoint* pts, size_t n, char* buf) {
+    char* p = buf;
+    for (size_t i = 0; i < n; ++i) {
+      const SpoolPoint& s = pts[i];
+      for (int a = 0; a < 3; ++a) p = put<int32_t>(p, quantise(s.p[a], a));
+      const double in = intensity_ && std::isfinite(s.intensity) ? std::nearbyint(s.intensity) : 0;
+      p = put<uint16_t>(p, static_cast<uint16_t>(std::clamp(in, 0.0, 65535.0)));
+      p = put<uint8_t>(p, 0x09);  // return 1 of 1
+      p = put<uint8_t>(p, 0);     // classification: never classified
+      p = put<int8_t>(p, 0);      // scan angle rank
+      p = put<uint8_t>(p, 0);     // user data
+      p = put<uint16_t>(p, 0);    // point source id
+      if (colour_)
+        for (int c = 0; c < 3; ++c) p = put<uint16_t>(p, static_cast<uint16_t>(s.rgb[c] * 257u));
+    }
+    file_.write(buf, static_cast<size_t>(p - buf));
+  }
+
+  fileio::AtomicFile file_;
+  std::optional<uint64_t> count_;
+  bool colour_, intensity_;
+  uint64_t written_ = 0, spooled_ = 0;
+  bool failed_ = false;
+  std::vector<SpoolPoint> memory_;
+  int spool_fd_ = -1;
+  std::string spool_name_;
+  double lo_[3] = {HUGE_VAL, HUGE_VAL, HUGE_VAL}, hi_[3] = {-HUGE_VAL, -HUGE_VAL, -HUGE_VAL};
+  double scale_ = 1e-9;
+};
+
+}  // namespace
+
+std::unique_ptr<PointWriter> make_las_writer(const std::string& path, const WriteOptions& options,
+                                             std::optional<uint64_t> count) {
+  return std::make_unique<LasWriter>(path, options, count);
+}
+
+}  // namespace specstream::io::detail
