@@ -46,11 +46,13 @@ inline bool operator<(const Key& a, const Key& b) {
   return a.x < b.x || (a.x == b.x && a.idx < b.idx);
 }
 inline bool operator<=(const Key& a, const Key& b) { return !(b < a); }
+inline auto by_key(int axis) {
+  return [axis](const Rec& a, const Rec& b) {
+    return a.pt.p[axis] < b.pt.p[axis] || (a.pt.p[axis] == b.pt.p[axis] && a.idx < b.idx);
+  };
+}
 
 constexpr uint32_t kBins = 2048;
-// Depth allowance for the pending histograms of right siblings on the recursion path (one per
-// level); log2(points / block_points) stays far below it for any cloud that fits on a disk.
-constexpr uint32_t kMaxStreamDepth = 48;
 
 // Histogram of values in [a, b] with a monotone bin function (so the k-th smallest value lies
 // in the bin where the cumulative count passes k) and the exact min/max value per bin (so a
@@ -117,7 +119,11 @@ uint64_t block_scratch_bytes(const BlockParams& p) {
 Budget plan_budget(const store::StoreReader& in, const BlockParams& p, uint64_t memory) {
   Budget b;
   b.io_bytes = std::clamp<uint64_t>(memory / 32, 256 << 10, 8 << 20) / sizeof(Rec) * sizeof(Rec);
-  b.hist_bytes = (8 + kMaxStreamDepth) * Histogram<double>::bytes();
+  // Six per partitioning pass, one per refinement, and one pending per level of the recursion
+  // path (the right siblings'): the depth is log2(points / block_points) + 1.
+  uint32_t depth = 2;
+  for (uint64_t m = std::max<uint32_t>(1, p.block_points); m < in.count(); m *= 2) ++depth;
+  b.hist_bytes = (8 + 2 * depth) * Histogram<double>::bytes();
   const uint64_t bpp = store::raw_bytes_per_point(in.attributes());
   b.input_bytes = uint64_t(in.chunk_points()) * (sizeof(Point) + bpp) + (64 << 10);
   const uint64_t raw = uint64_t(p.chunk_points) * bpp;
@@ -224,13 +230,11 @@ class Builder {
     const uint64_t n = in_.count();
     if (n == 0) return;
     if (fits_in_core(n)) {
-      std::vector<Rec> recs;
-      load(Source{}, recs);
+      std::vector<Rec>& recs = load(Source{});
       Box3 box;
       for (const Rec& r : recs) box.add(r.pt.p);
       const int32_t id = add_node(box, 0, n, -1);
       in_core(recs.data(), n, id);
-      release(recs);
       return;
     }
     // First pass: the tight box, and a histogram per axis over the manifest bounds (which the
@@ -304,17 +308,22 @@ class Builder {
     fileio::close_fd(fd);
   }
 
-  void load(const Source& s, std::vector<Rec>& recs) {
-    const uint64_t n = s.path.empty() ? in_.count() : s.count;
-    acct_.add(n * sizeof(Rec));
-    recs.clear();
-    recs.reserve(n);
-    scan(s, [&](const Rec* r, size_t m) { recs.insert(recs.end(), r, r + m); });
-    if (recs.size() != n) throw Error("internal: node size changed while loading");
+  // The core area: one vector reused for every load and every median interval (so blocks
+  // do not each allocate and fault in fresh pages); it only grows, within core_bytes.
+  void reserve_core(uint64_t n) {
+    if (n <= core_.capacity()) return;
+    acct_.sub(core_.capacity() * sizeof(Rec));
+    std::vector<Rec>().swap(core_);
+    core_.reserve(n);
+    acct_.add(core_.capacity() * sizeof(Rec));
   }
-  void release(std::vector<Rec>& recs) {
-    acct_.sub(recs.capacity() * sizeof(Rec));
-    std::vector<Rec>().swap(recs);
+  std::vector<Rec>& load(const Source& s) {
+    const uint64_t n = s.path.empty() ? in_.count() : s.count;
+    reserve_core(n);
+    core_.clear();
+    scan(s, [&](const Rec* r, size_t m) { core_.insert(core_.end(), r, r + m); });
+    if (core_.size() != n) throw Error("internal: node size changed while loading");
+    return core_;
   }
   void drop(const Source& s) {
     if (s.path.empty()) return;
@@ -322,21 +331,26 @@ class Builder {
     std::filesystem::remove(s.path, ec);
   }
 
-  // Exact key of rank k (0-based) of the source's points along `axis`, starting from a
-  // histogram of those coordinates.
-  Key select(const Source& s, int axis, const Histogram<double>& h, uint64_t k) {
-    // Interval [lo, hi] of keys known to hold rank k, with `below` points under it.
-    uint64_t below = 0, inside = 0;
+  // Interval [lo, hi] of (coordinate, index) keys that holds the key of rank k (0-based) of
+  // the source's points along `axis`, with `below` points under it and `inside` in it, narrow
+  // enough that the records inside fit in the core area. Starts from a histogram of those
+  // coordinates; every refinement pass strictly shrinks the interval (its ends are keys that
+  // occur, and they fall in different bins), by coordinate and then, when all candidates
+  // share one coordinate, by index.
+  struct Interval {
     Key lo{}, hi{};
+    uint64_t below = 0, inside = 0;
+  };
+  Interval find_interval(const Source& s, int axis, const Histogram<double>& h, uint64_t k) {
+    Interval iv;
     auto from_x_hist = [&](const Histogram<double>& hx, const Key& clip_lo, const Key& clip_hi) {
       uint64_t cum = 0;
       for (uint32_t b = 0; b < kBins; ++b) {
-        if (below + cum + hx.count[b] > k) {
-          below += cum;
-          inside = hx.count[b];
-          lo = std::max(Key{hx.mn[b], 0}, clip_lo, [](const Key& x, const Key& y) { return x < y; });
-          hi = std::min(Key{hx.mx[b], std::numeric_limits<uint64_t>::max()}, clip_hi,
-                        [](const Key& x, const Key& y) { return x < y; });
+        if (iv.below + cum + hx.count[b] > k) {
+          iv.below += cum;
+          iv.inside = hx.count[b];
+          iv.lo = std::max(Key{hx.mn[b], 0}, clip_lo);
+          iv.hi = std::min(Key{hx.mx[b], std::numeric_limits<uint64_t>::max()}, clip_hi);
           return;
         }
         cum += hx.count[b];
@@ -346,66 +360,46 @@ class Builder {
     const Key all_lo{-std::numeric_limits<double>::infinity(), 0};
     const Key all_hi{std::numeric_limits<double>::infinity(), std::numeric_limits<uint64_t>::max()};
     from_x_hist(h, all_lo, all_hi);
-    const uint64_t key_cap = std::max<uint64_t>(budget_.core_bytes / sizeof(Key), 1);
-    while (inside > key_cap) {
+    const uint64_t cap = std::max<uint64_t>(budget_.core_bytes / sizeof(Rec), 1);
+    while (iv.inside > cap) {
       ++stats.refine_passes;
+      const Key lo = iv.lo, hi = iv.hi;
       if (lo.x < hi.x) {
         Histogram<double> hx;
         hx.reset(lo.x, hi.x);
-        acct_.add(Histogram<double>::bytes());
         scan(s, [&](const Rec* r, size_t m) {
           for (size_t i = 0; i < m; ++i) {
             const Key key{r[i].pt.p[axis], r[i].idx};
             if (lo <= key && key <= hi) hx.add(key.x);
           }
         });
-        acct_.sub(Histogram<double>::bytes());
         from_x_hist(hx, lo, hi);
       } else {
         // Every candidate has the same coordinate: narrow down by index.
-        Histogram<uint64_t> hi_hist;
-        hi_hist.reset(lo.idx, std::min<uint64_t>(hi.idx, in_.count() - 1));
-        acct_.add(Histogram<uint64_t>::bytes());
+        Histogram<uint64_t> hix;
+        hix.reset(lo.idx, std::min<uint64_t>(hi.idx, in_.count() - 1));
         scan(s, [&](const Rec* r, size_t m) {
           for (size_t i = 0; i < m; ++i) {
             const Key key{r[i].pt.p[axis], r[i].idx};
-            if (lo <= key && key <= hi) hi_hist.add(key.idx);
+            if (lo <= key && key <= hi) hix.add(key.idx);
           }
         });
-        acct_.sub(Histogram<uint64_t>::bytes());
         uint64_t cum = 0;
         bool found = false;
         for (uint32_t b = 0; b < kBins && !found; ++b) {
-          if (below + cum + hi_hist.count[b] > k) {
-            below += cum;
-            inside = hi_hist.count[b];
-            const double x = lo.x;
-            lo = Key{x, hi_hist.mn[b]};
-            hi = Key{x, hi_hist.mx[b]};
+          if (iv.below + cum + hix.count[b] > k) {
+            iv.below += cum;
+            iv.inside = hix.count[b];
+            iv.lo = Key{lo.x, hix.mn[b]};
+            iv.hi = Key{lo.x, hix.mx[b]};
             found = true;
           }
-          cum += hi_hist.count[b];
+          cum += hix.count[b];
         }
         if (!found) throw Error("internal: median rank beyond the index histogram count");
       }
     }
-    // Selection among the points of the interval.
-    std::vector<Key> keys;
-    acct_.add(inside * sizeof(Key));
-    keys.reserve(inside);
-    scan(s, [&](const Rec* r, size_t m) {
-      for (size_t i = 0; i < m; ++i) {
-        const Key key{r[i].pt.p[axis], r[i].idx};
-        if (lo <= key && key <= hi) keys.push_back(key);
-      }
-    });
-    if (keys.size() != inside || k < below || k - below >= inside)
-      throw Error("internal: median bin count changed between passes");
-    const auto nth = keys.begin() + ptrdiff_t(k - below);
-    std::nth_element(keys.begin(), nth, keys.end());
-    const Key result = *nth;
-    acct_.sub(inside * sizeof(Key));
-    return result;
+    return iv;
   }
 
   // ---- the streamed recursion --------------------------------------------------------------
@@ -414,20 +408,21 @@ class Builder {
     const uint64_t n = s.count;
     const int32_t id = add_node(box, begin, n, parent);
     if (n <= params_.block_points || fits_in_core(n)) {
-      std::vector<Rec> recs;
-      load(s, recs);
+      std::vector<Rec>& recs = load(s);
       drop(s);
       in_core(recs.data(), n, id);
-      release(recs);
       return id;
     }
     ++stats.out_of_core_nodes;
     const int axis = box.longest_axis();
     const uint64_t nl = n - n / 2;
-    const Key split = select(s, axis, hist, nl - 1);
+    const Interval iv = find_interval(s, axis, hist, nl - 1);
 
-    // Partitioning pass: children files, their tight boxes and per-axis histograms over this
-    // node's box (the child's axis is known only after the pass).
+    // Partitioning pass: keys below the interval go left, above it right, and the records in
+    // it (they fit in the core area) are held until the pass ends, then split exactly. Also
+    // made: the children's tight boxes and per-axis histograms over this node's box (a child's
+    // axis is known only after the pass). The order of a child file does not matter: splits
+    // are by key, and a block is sorted by index before it is emitted.
     const std::string lpath = temp_.path() + "/node" + std::to_string(id) + ".L";
     const std::string rpath = temp_.path() + "/node" + std::to_string(id) + ".R";
     Box3 cbox[2];
@@ -436,20 +431,41 @@ class Builder {
       for (int k = 0; k < 3; ++k) side[k].reset(box.lo[k], box.hi[k]);
     uint64_t ccount[2] = {0, 0};
     {
-      RecWriter lw(lpath, left_buf_, io_recs_), rw(rpath, right_buf_, io_recs_);
+      RecWriter w[2] = {RecWriter(lpath, left_buf_, io_recs_),
+                        RecWriter(rpath, right_buf_, io_recs_)};
+      const auto put = [&](int side, const Rec& q) {
+        w[side].push(q);
+        ++ccount[side];
+        cbox[side].add(q.pt.p);
+        for (int k = 0; k < 3; ++k) ch[side][k].add(q.pt.p[k]);
+      };
+      reserve_core(iv.inside);
+      std::vector<Rec>& mid = core_;
+      mid.clear();
       scan(s, [&](const Rec* r, size_t m) {
         for (size_t i = 0; i < m; ++i) {
           const Rec& q = r[i];
-          const int side = Key{q.pt.p[axis], q.idx} <= split ? 0 : 1;
-          (side == 0 ? lw : rw).push(q);
-          ++ccount[side];
-          cbox[side].add(q.pt.p);
-          for (int k = 0; k < 3; ++k) ch[side][k].add(q.pt.p[k]);
+          const Key key{q.pt.p[axis], q.idx};
+          if (key < iv.lo) {
+            put(0, q);
+          } else if (iv.hi < key) {
+            put(1, q);
+          } else {
+            if (mid.size() == iv.inside)
+              throw Error("internal: median interval count changed between passes");
+            mid.push_back(q);
+          }
         }
       });
-      lw.close();
-      rw.close();
-      stats.bytes_written += lw.bytes() + rw.bytes();
+      if (mid.size() != iv.inside)
+        throw Error("internal: median interval count changed between passes");
+      const uint64_t r = nl - 1 - iv.below;
+      std::nth_element(mid.begin(), mid.begin() + ptrdiff_t(r), mid.end(), by_key(axis));
+      for (uint64_t i = 0; i < mid.size(); ++i) put(i <= r ? 0 : 1, mid[i]);
+      mid.clear();
+      w[0].close();
+      w[1].close();
+      stats.bytes_written += w[0].bytes() + w[1].bytes();
     }
     drop(s);
     if (ccount[0] != nl || ccount[1] != n - nl)
@@ -478,9 +494,7 @@ class Builder {
     }
     const int axis = tree.nodes[size_t(id)].box.longest_axis();
     const uint64_t nl = n - n / 2;
-    std::nth_element(recs, recs + (nl - 1), recs + n, [axis](const Rec& a, const Rec& b) {
-      return a.pt.p[axis] < b.pt.p[axis] || (a.pt.p[axis] == b.pt.p[axis] && a.idx < b.idx);
-    });
+    std::nth_element(recs, recs + (nl - 1), recs + n, by_key(axis));
     Box3 lb, rb;
     for (uint64_t i = 0; i < nl; ++i) lb.add(recs[i].pt.p);
     for (uint64_t i = nl; i < n; ++i) rb.add(recs[i].pt.p);
@@ -533,6 +547,7 @@ class Builder {
   TempDir temp_;
   store::StoreWriter& out_;
   std::vector<Rec> io_;
+  std::vector<Rec> core_;
   Rec* read_buf_ = nullptr;
   Rec* left_buf_ = nullptr;
   Rec* right_buf_ = nullptr;

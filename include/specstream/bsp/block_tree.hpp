@@ -32,7 +32,7 @@ struct BlockParams {
   uint32_t chunk_points = 65536;  // chunk size of the output store
   // Leaf size of the in-core BSP (bsp::build_bsp) whose leaf order is the order of a block's
   // points in the output store (so the in-core layout of a block reads them in BSP order too).
-  uint32_t order_leaf_points = 32;
+  uint32_t order_leaf_points = 128;
 };
 
 struct BlockNode {  // node of the top tree (above the blocks)
