@@ -562,23 +562,24 @@ void PatchRecordReader::Impl::read(uint32_t id, PatchRecord& out) const {
   check_id(id);
   const uint64_t off = offset(id);
   const uint32_t c = csize(id), rs = rsize(id);
-  const std::string where = "patch record " + std::to_string(id);
+  // Built only on failure: a read that succeeds allocates nothing beyond its output.
+  auto where = [id] { return "patch record " + std::to_string(id); };
   Scratch& s = scratch();
   s.compressed.resize(c);
   fileio::pread_all(fd, s.compressed.data(), c, off, path);
   const uint64_t stored = sum(id), computed = xxh64(s.compressed.data(), c, record_seed(file_id, id));
   if (stored != computed)
-    fail(off, where + ": checksum mismatch (stored " + hex(stored) + ", computed " +
+    fail(off, where() + ": checksum mismatch (stored " + hex(stored) + ", computed " +
                   hex(computed) + "): the record is damaged");
   s.raw.resize(rs);
   const int got = LZ4_decompress_safe(reinterpret_cast<const char*>(s.compressed.data()),
                                       reinterpret_cast<char*>(s.raw.data()), int(c), int(rs));
   if (got != int(rs))
-    fail(off, where + ": does not decompress to its recorded " + std::to_string(rs) + " bytes");
+    fail(off, where() + ": does not decompress to its recorded " + std::to_string(rs) + " bytes");
   decode_record(s.raw.data(), rs, id, out,
-                [&](const std::string& what) { fail(off, where + ": " + what); });
+                [&](const std::string& what) { fail(off, where() + ": " + what); });
   if (out.interior_count() != npts(id))
-    fail(off, where + ": holds " + std::to_string(out.interior_count()) +
+    fail(off, where() + ": holds " + std::to_string(out.interior_count()) +
                   " interior points, the index says " + std::to_string(npts(id)));
   s.trim();
 }
