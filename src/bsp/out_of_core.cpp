@@ -16,6 +16,7 @@
 #include <unistd.h>
 
 #include <tbb/task_arena.h>
+#include <time.h>
 
 #include <algorithm>
 #include <atomic>
@@ -112,8 +113,9 @@ struct Budget {
 uint64_t block_scratch_bytes(const BlockParams& p) {
   const uint64_t bp = p.block_points;
   const uint64_t leaves = bp / std::max<uint32_t>(1, p.order_leaf_points) + 1;
-  // Point copy + build_bsp's items (32 B) and order (4 B), its nodes and per-level results.
-  return bp * (sizeof(Point) + 32 + 4) + 2 * leaves * (sizeof(BspNode) + 4 + 128) + (1 << 16);
+  // Point copy + (index, slot) sort pairs + build_bsp's items (32 B) and order (4 B), its nodes
+  // and per-level results.
+  return bp * (sizeof(Point) + 16 + 32 + 4) + 2 * leaves * (sizeof(BspNode) + 4 + 128) + (1 << 16);
 }
 
 Budget plan_budget(const store::StoreReader& in, const BlockParams& p, uint64_t memory) {
@@ -224,6 +226,7 @@ class Builder {
     right_buf_ = io_.data() + 2 * io_recs;
     io_recs_ = io_recs;
     pts_.reserve(params.block_points);
+    by_index_.reserve(params.block_points);
   }
 
   void run() {
@@ -511,9 +514,13 @@ class Builder {
 
   void emit_block(Rec* recs, uint64_t n, int32_t id) {
     // Index order first: the block's content is then the same whichever path produced it.
-    std::sort(recs, recs + n, [](const Rec& a, const Rec& b) { return a.idx < b.idx; });
+    // (Sorting 16-byte (index, slot) pairs, then gathering, moves far less than sorting the
+    // 56-byte records.)
+    by_index_.resize(n);
+    for (uint32_t i = 0; i < n; ++i) by_index_[i] = {recs[i].idx, i};
+    std::sort(by_index_.begin(), by_index_.end());
     pts_.resize(n);
-    for (uint64_t i = 0; i < n; ++i) pts_[i] = recs[i].pt;
+    for (uint64_t i = 0; i < n; ++i) pts_[i] = recs[by_index_[i].second].pt;
     BspTree t = build_bsp(std::span<const Point>(pts_.data(), n), params_.order_leaf_points);
     // Permute in place: new pts_[j] = old pts_[order[j]] (order is consumed as the marker).
     std::vector<uint32_t>& order = t.order;
@@ -553,7 +560,14 @@ class Builder {
   Rec* right_buf_ = nullptr;
   size_t io_recs_ = 0;
   std::vector<Point> pts_;
+  std::vector<std::pair<uint64_t, uint32_t>> by_index_;
 };
+
+double process_cpu_seconds() {
+  timespec ts{};
+  ::clock_gettime(CLOCK_PROCESS_CPUTIME_ID, &ts);
+  return double(ts.tv_sec) + 1e-9 * double(ts.tv_nsec);
+}
 
 void check_params(const BlockParams& p) {
   if (p.block_points == 0) throw UsageError("block_points must be at least 1");
@@ -577,6 +591,7 @@ BlockTree build_blocks(const store::StoreReader& input, const std::string& outpu
                        const BlockParams& params, uint64_t memory_bytes,
                        const std::string& temp_dir, BuildStats* stats) {
   const auto t0 = std::chrono::steady_clock::now();
+  const double cpu0 = process_cpu_seconds();
   const uint64_t need = min_memory_bytes(input, params);
   if (memory_bytes < need)
     throw Error("memory budget " + format_bytes(memory_bytes) + " is too small for the BSP " +
@@ -636,6 +651,7 @@ BlockTree build_blocks(const store::StoreReader& input, const std::string& outpu
   st.blocks = tree.blocks.size();
   st.passes = tree.points ? uint32_t((points_read + tree.points - 1) / tree.points) : 0;
   st.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  st.cpu_seconds = process_cpu_seconds() - cpu0;
   if (stats) *stats = st;
   return tree;
 }

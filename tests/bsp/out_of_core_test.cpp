@@ -395,9 +395,9 @@ TEST(OutOfCoreBsp, MemoryBoundedByBudget) {
   });
   const double growth = double(peak > base ? peak - base : 0) / kMiB;
   std::printf("[ memory   ] %llu points: RssAnon growth %.1f MiB (budget 32 MiB, accounted "
-              "peak %.1f MiB), %.2f s = %.2f M points/s, %u passes\n",
+              "peak %.1f MiB), %.2f s = %.2f M points/s (CPU %.2f s), %u passes\n",
               (unsigned long long)n, growth, double(st.peak_buffer_bytes) / kMiB, st.seconds,
-              double(n) / st.seconds * 1e-6, st.passes);
+              double(n) / st.seconds * 1e-6, st.cpu_seconds, st.passes);
   EXPECT_GT(st.out_of_core_nodes, 0u);
   EXPECT_LE(st.peak_buffer_bytes, budget);
   if (!OOC_SANITIZED) {
@@ -670,11 +670,13 @@ TEST(OutOfCoreBsp, DISABLED_Throughput10M) {
     const uint64_t base = read_memory_use().rss_anon;
     const uint64_t peak = peak_anon_during(
         [&] { build_blocks(in, out, bp, budget, (dir / "tmp").string(), &st); });
-    std::printf("[ bench    ] %llu points, budget %llu MiB: %.2f s = %.2f M points/s, %u passes, "
+    std::printf("[ bench    ] %llu points, budget %llu MiB: %.2f s = %.2f M points/s (CPU %.2f s), "
+                "%u passes, "
                 "%.0f MB read, %.0f MB written, %llu streamed nodes, peak RssAnon +%.0f MiB, "
                 "accounted %.0f MiB\n",
                 (unsigned long long)n, (unsigned long long)(budget >> 20), st.seconds,
-                double(n) / st.seconds * 1e-6, st.passes, double(st.bytes_read) * 1e-6,
+                double(n) / st.seconds * 1e-6, st.cpu_seconds, st.passes,
+                double(st.bytes_read) * 1e-6,
                 double(st.bytes_written) * 1e-6, (unsigned long long)st.out_of_core_nodes,
                 double(peak - base) / kMiB, double(st.peak_buffer_bytes) / kMiB);
     fs::remove_all(out);

@@ -29,6 +29,7 @@ namespace specstream::bsp {
 
 struct BuildStats {
   double seconds = 0;
+  double cpu_seconds = 0;  // CPU time of the whole process (all threads) during the build
   // Sequential passes over the data: points read (input store + temporary files, every pass)
   // divided by the point count, rounded up. An in-core build reads the input once (1) plus
   // the output read-back that computes the final boxes (1).
