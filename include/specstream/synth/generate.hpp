@@ -51,7 +51,8 @@ void generate_batch(const Surface& surface, const GenerateParams& params, uint64
                     std::vector<Point>& out);
 
 // Streams all points, in order, to `consumer` in batches of at most kGenerateBatch. Batches are
-// made in parallel (TBB, current arena) a few at a time, so memory stays bounded.
+// made in parallel (a TBB pipeline in the current arena, at most 8 batches in flight, ~25 MiB)
+// while the consumer runs on earlier ones; the consumer is called serially, in batch order.
 void generate(const GenerateParams& params,
               const std::function<void(std::span<const Point>)>& consumer);
 // All points in memory (tests).
