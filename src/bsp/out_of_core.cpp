@@ -587,6 +587,17 @@ uint64_t min_memory_bytes(const store::StoreReader& input, const BlockParams& pa
   return b.reserved + uint64_t(params.block_points) * sizeof(Rec);
 }
 
+void check_tree_matches_store(const BlockTree& tree, const store::StoreReader& store,
+                              const std::string& tree_name) {
+  if (tree.store_id != store.store_id() || tree.points != store.count() ||
+      tree.attributes != store.attributes())
+    throw FormatError::in_file(
+        tree_name, "block tree does not belong to store '" + store.dir() + "' (tree: id " +
+                       std::to_string(tree.store_id) + ", " + std::to_string(tree.points) +
+                       " points; store: id " + std::to_string(store.store_id()) + ", " +
+                       std::to_string(store.count()) + " points)");
+}
+
 BlockTree build_blocks(const store::StoreReader& input, const std::string& output_store,
                        const BlockParams& params, uint64_t memory_bytes,
                        const std::string& temp_dir, BuildStats* stats) {

@@ -347,6 +347,11 @@ TEST(OutOfCoreBsp, ByteIdenticalForAnyBudgetAndThreadCount) {
     tbb::global_control one(tbb::global_control::max_allowed_parallelism, 1);
     runs.push_back(build(input, dir, "m16t1", bp, 16 * kMiB));
   }
+  {
+    store::StoreReader in(input);
+    runs.push_back(build(input, dir, "mmin", bp, min_memory_bytes(in, bp)));
+  }
+  EXPECT_GT(runs[3].stats.out_of_core_nodes, runs[0].stats.out_of_core_nodes);
   EXPECT_GT(runs[0].stats.out_of_core_nodes, 0u);
   EXPECT_EQ(runs[1].stats.out_of_core_nodes, 0u);
   const std::string pts0 = read_file_bytes(fs::path(runs[0].store_dir) / "points.bin");
@@ -363,9 +368,11 @@ TEST(OutOfCoreBsp, ByteIdenticalForAnyBudgetAndThreadCount) {
   const double eps = 1e-6 * runs[0].tree.nodes[0].box.diagonal();
   check_tree(runs[0].tree, got, bp.block_points, eps);
   std::printf("[ stats    ] 16 MiB: %u passes, %llu streamed nodes, peak buffers %.1f MiB; "
-              "1 GiB: %u passes\n",
+              "1 GiB: %u passes; minimum %.1f MiB: %u passes, %llu streamed nodes\n",
               runs[0].stats.passes, (unsigned long long)runs[0].stats.out_of_core_nodes,
-              double(runs[0].stats.peak_buffer_bytes) / kMiB, runs[1].stats.passes);
+              double(runs[0].stats.peak_buffer_bytes) / kMiB, runs[1].stats.passes,
+              double(runs[3].stats.peak_buffer_bytes) / kMiB, runs[3].stats.passes,
+              (unsigned long long)runs[3].stats.out_of_core_nodes);
 }
 
 // Peak private memory during a streamed build from a 2 M point store with a 32 MiB budget
@@ -488,6 +495,8 @@ TEST(OutOfCoreBsp, TreeFileRoundTripAndDamage) {
   bp.chunk_points = 2048;
   const Built b = build(input, dir, "t", bp, 64 * kMiB);
   const BlockTree r = read_block_tree(b.tree_file);
+  EXPECT_NO_THROW(check_tree_matches_store(r, store::StoreReader(b.store_dir), b.tree_file));
+  EXPECT_THROW(check_tree_matches_store(r, store::StoreReader(input), b.tree_file), FormatError);
   ASSERT_EQ(r.nodes.size(), b.tree.nodes.size());
   ASSERT_EQ(r.blocks, b.tree.blocks);
   EXPECT_EQ(r.points, b.tree.points);

@@ -56,4 +56,9 @@ BlockTree build_blocks(const store::StoreReader& input, const std::string& outpu
                        const BlockParams& params, uint64_t memory_bytes,
                        const std::string& temp_dir, BuildStats* stats = nullptr);
 
+// Throws FormatError naming `tree_name` unless `tree` describes `store` (same store id, point
+// count and attributes): a tree must never be applied to another store's points.
+void check_tree_matches_store(const BlockTree& tree, const store::StoreReader& store,
+                              const std::string& tree_name);
+
 }  // namespace specstream::bsp
