@@ -15,6 +15,7 @@
 #include <fcntl.h>
 #include <unistd.h>
 
+#include <tbb/parallel_invoke.h>
 #include <tbb/task_arena.h>
 #include <time.h>
 
@@ -54,6 +55,8 @@ inline auto by_key(int axis) {
 }
 
 constexpr uint32_t kBins = 2048;
+// In-core nodes at least this large split their two children in parallel.
+constexpr uint64_t kParallelSplitPoints = 1u << 16;
 
 // Histogram of values in [a, b] with a monotone bin function (so the k-th smallest value lies
 // in the bin where the cumulative count passes k) and the exact min/max value per bin (so a
@@ -237,7 +240,7 @@ class Builder {
       Box3 box;
       for (const Rec& r : recs) box.add(r.pt.p);
       const int32_t id = add_node(box, 0, n, -1);
-      in_core(recs.data(), n, id);
+      in_core(recs.data(), id);
       return;
     }
     // First pass: the tight box, and a histogram per axis over the manifest bounds (which the
@@ -413,7 +416,7 @@ class Builder {
     if (n <= params_.block_points || fits_in_core(n)) {
       std::vector<Rec>& recs = load(s);
       drop(s);
-      in_core(recs.data(), n, id);
+      in_core(recs.data(), id);
       return id;
     }
     ++stats.out_of_core_nodes;
@@ -489,27 +492,55 @@ class Builder {
   }
 
   // ---- in core ---------------------------------------------------------------------------
-  // Node `id` (already added, box set) holds recs[0, n).
-  void in_core(Rec* recs, uint64_t n, int32_t id) {
-    if (n <= params_.block_points) {
-      emit_block(recs, n, id);
-      return;
+  // Node `id` (already added, box set) holds recs[0, n). The shape of its subtree (ranges,
+  // links, pre-order ids) depends on n and block_points only, so it is laid out first; then
+  // the splits run in parallel on disjoint ranges, each writing only its own nodes (the result
+  // cannot depend on scheduling); then the blocks are emitted in order.
+  void in_core(Rec* recs, int32_t id) {
+    const size_t first = size_t(id);
+    skeleton(id);
+    split_in_core(recs, tree.nodes[first].begin, id);
+    for (size_t i = first; i < tree.nodes.size(); ++i) {
+      const BlockNode& d = tree.nodes[i];
+      if (d.left < 0) emit_block(recs + (d.begin - tree.nodes[first].begin), d.count(), int32_t(i));
     }
-    const int axis = tree.nodes[size_t(id)].box.longest_axis();
-    const uint64_t nl = n - n / 2;
-    std::nth_element(recs, recs + (nl - 1), recs + n, by_key(axis));
-    Box3 lb, rb;
-    for (uint64_t i = 0; i < nl; ++i) lb.add(recs[i].pt.p);
-    for (uint64_t i = nl; i < n; ++i) rb.add(recs[i].pt.p);
-    const uint64_t begin = tree.nodes[size_t(id)].begin;
-    tree.nodes[size_t(id)].axis = axis;
-    tree.nodes[size_t(id)].split = 0.5 * (lb.hi[axis] + rb.lo[axis]);
-    const int32_t l = add_node(lb, begin, nl, id);
-    in_core(recs, nl, l);
-    const int32_t r = add_node(rb, begin + nl, n - nl, id);
-    in_core(recs + nl, n - nl, r);
+  }
+
+  void skeleton(int32_t id) {
+    const uint64_t n = tree.nodes[size_t(id)].count();
+    if (n <= params_.block_points) return;
+    const uint64_t begin = tree.nodes[size_t(id)].begin, nl = n - n / 2;
+    const int32_t l = add_node(Box3{}, begin, nl, id);
     tree.nodes[size_t(id)].left = l;
+    skeleton(l);
+    const int32_t r = add_node(Box3{}, begin + nl, n - nl, id);
     tree.nodes[size_t(id)].right = r;
+    skeleton(r);
+  }
+
+  // recs[0] is store position `base`.
+  void split_in_core(Rec* recs, uint64_t base, int32_t id) {
+    BlockNode& d = tree.nodes[size_t(id)];
+    if (d.left < 0) return;
+    Rec* b = recs + (d.begin - base);
+    const uint64_t n = d.count(), nl = n - n / 2;
+    const int axis = d.box.longest_axis();
+    std::nth_element(b, b + (nl - 1), b + n, by_key(axis));
+    Box3 lb, rb;
+    for (uint64_t i = 0; i < nl; ++i) lb.add(b[i].pt.p);
+    for (uint64_t i = nl; i < n; ++i) rb.add(b[i].pt.p);
+    d.axis = axis;
+    d.split = 0.5 * (lb.hi[axis] + rb.lo[axis]);
+    tree.nodes[size_t(d.left)].box = lb;
+    tree.nodes[size_t(d.right)].box = rb;
+    const int32_t l = d.left, r = d.right;
+    if (n >= kParallelSplitPoints) {
+      tbb::parallel_invoke([&] { split_in_core(recs, base, l); },
+                           [&] { split_in_core(recs, base, r); });
+    } else {
+      split_in_core(recs, base, l);
+      split_in_core(recs, base, r);
+    }
   }
 
   void emit_block(Rec* recs, uint64_t n, int32_t id) {
