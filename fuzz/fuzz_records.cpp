@@ -57,7 +57,8 @@ void repair(std::vector<uint8_t>& f) {
       const uint64_t off = get<uint64_t>(f, e);
       const uint32_t c = get<uint32_t>(f, e + 8);
       if (off <= f.size() && c <= f.size() - off)
-        put<uint64_t>(f, e + 16, xxh64(f.data() + off, c, layout::record_seed(file_id, uint32_t(i))));
+        put<uint64_t>(f, e + 16,
+                      xxh64(f.data() + off, c, layout::record_seed(file_id, uint32_t(i))));
     }
     put<uint64_t>(f, 48, xxh64(f.data() + index_offset, n * 32, file_id));
   }

@@ -107,13 +107,13 @@ struct Layout {  // sizes of the variable sections of one record
 
 void check_grid(const std::string& path, uint32_t id, const char* name, const sda::HeightGrid& g) {
   if (g.nu < 0 || g.nv < 0 || g.nu > kMaxGridSide || g.nv > kMaxGridSide)
-    bad_record(path, id, std::string(name) + " size " + std::to_string(g.nu) + " x " +
-                             std::to_string(g.nv) + " is outside 0 .. " +
-                             std::to_string(kMaxGridSide));
+    bad_record(path, id,
+               std::string(name) + " size " + std::to_string(g.nu) + " x " + std::to_string(g.nv) +
+                   " is outside 0 .. " + std::to_string(kMaxGridSide));
   if (g.h.size() != g.size())
-    bad_record(path, id, std::string(name) + " holds " + std::to_string(g.h.size()) +
-                             " values for a " + std::to_string(g.nu) + " x " +
-                             std::to_string(g.nv) + " grid");
+    bad_record(path, id,
+               std::string(name) + " holds " + std::to_string(g.h.size()) + " values for a " +
+                   std::to_string(g.nu) + " x " + std::to_string(g.nv) + " grid");
 }
 
 // Serialises `r` into `raw` (resized). Validates the ordering rules the format relies on.
@@ -128,9 +128,11 @@ void encode_record(const PatchRecord& r, const std::string& path, std::vector<ui
                          10 * uint64_t(r.overlap_ids.size()) + 5 * uint64_t(r.neighbours.size());
   // The exact size is known only after encoding; the bound is at most ~2x it.
   if (kFixedBytes + 4 * floats + 2 * r.interior_ranges.size() + r.overlap_ids.size() +
-          r.neighbours.size() > kMaxRecordRawBytes)
-    bad_record(path, r.id, "record exceeds the " + std::to_string(kMaxRecordRawBytes) +
-                               "-byte limit of the format");
+          r.neighbours.size() >
+      kMaxRecordRawBytes)
+    bad_record(
+        path, r.id,
+        "record exceeds the " + std::to_string(kMaxRecordRawBytes) + "-byte limit of the format");
   raw.resize(bound);
   uint8_t* const base = raw.data();
 
@@ -156,9 +158,9 @@ void encode_record(const PatchRecord& r, const std::string& path, std::vector<ui
   for (size_t i = 0; i < r.interior_ranges.size(); ++i) {
     const PointRange& q = r.interior_ranges[i];
     if (q.begin < prev_end)
-      bad_record(path, r.id, "interior range " + std::to_string(i) + " begins at " +
-                                 std::to_string(q.begin) + ", before the end " +
-                                 std::to_string(prev_end) + " of the previous one");
+      bad_record(path, r.id,
+                 "interior range " + std::to_string(i) + " begins at " + std::to_string(q.begin) +
+                     ", before the end " + std::to_string(prev_end) + " of the previous one");
     if (q.count > std::numeric_limits<uint64_t>::max() - q.begin)
       bad_record(path, r.id, "interior range " + std::to_string(i) + " overflows 64 bits");
     p = put_varint(p, q.begin - prev_end);
@@ -172,8 +174,8 @@ void encode_record(const PatchRecord& r, const std::string& path, std::vector<ui
   for (size_t i = 0; i < r.overlap_ids.size(); ++i) {
     const uint64_t v = r.overlap_ids[i];
     if (i > 0 && v <= r.overlap_ids[i - 1])
-      bad_record(path, r.id, "overlap ids are not strictly ascending at position " +
-                                 std::to_string(i));
+      bad_record(path, r.id,
+                 "overlap ids are not strictly ascending at position " + std::to_string(i));
     p = put_varint(p, i == 0 ? v : v - r.overlap_ids[i - 1] - 1);
   }
   L.overlap_count = r.overlap_ids.size();
@@ -183,16 +185,17 @@ void encode_record(const PatchRecord& r, const std::string& path, std::vector<ui
   for (size_t i = 0; i < r.neighbours.size(); ++i) {
     const uint32_t v = r.neighbours[i];
     if (i > 0 && v <= r.neighbours[i - 1])
-      bad_record(path, r.id, "neighbour ids are not strictly ascending at position " +
-                                 std::to_string(i));
+      bad_record(path, r.id,
+                 "neighbour ids are not strictly ascending at position " + std::to_string(i));
     p = put_varint(p, i == 0 ? v : v - r.neighbours[i - 1] - 1);
   }
   L.neighbour_count = uint32_t(r.neighbours.size());
   L.neighbour_bytes = uint32_t(p - s);
   const uint64_t size = uint64_t(p - base);
   if (size > kMaxRecordRawBytes)
-    bad_record(path, r.id, "record exceeds the " + std::to_string(kMaxRecordRawBytes) +
-                               "-byte limit of the format");
+    bad_record(
+        path, r.id,
+        "record exceeds the " + std::to_string(kMaxRecordRawBytes) + "-byte limit of the format");
 
   // Fixed part.
   uint8_t* q = base;
@@ -418,9 +421,9 @@ void PatchRecordWriter::append(const PatchRecord& r) {
   encode_record(r, m.path, m.raw);
   const int bound = LZ4_compressBound(int(m.raw.size()));
   m.compressed.resize(size_t(bound));
-  const int c = LZ4_compress_default(reinterpret_cast<const char*>(m.raw.data()),
-                                     reinterpret_cast<char*>(m.compressed.data()),
-                                     int(m.raw.size()), bound);
+  const int c =
+      LZ4_compress_default(reinterpret_cast<const char*>(m.raw.data()),
+                           reinterpret_cast<char*>(m.compressed.data()), int(m.raw.size()), bound);
   if (c <= 0) throw Error("patch record writer '" + m.path + "': LZ4 compression failed");
   const uint64_t offset = m.file.size();
   m.file.write(m.compressed.data(), size_t(c));
@@ -457,9 +460,15 @@ void PatchRecordWriter::commit() {
   std::vector<uint8_t>().swap(m.compressed);
 }
 
-uint64_t PatchRecordWriter::count() const { return impl_->count; }
-uint64_t PatchRecordWriter::bytes_written() const { return impl_->file.size(); }
-const std::string& PatchRecordWriter::path() const { return impl_->path; }
+uint64_t PatchRecordWriter::count() const {
+  return impl_->count;
+}
+uint64_t PatchRecordWriter::bytes_written() const {
+  return impl_->file.size();
+}
+const std::string& PatchRecordWriter::path() const {
+  return impl_->path;
+}
 
 // ---- reader ------------------------------------------------------------------------------
 struct PatchRecordReader::Impl {
@@ -483,8 +492,8 @@ struct PatchRecordReader::Impl {
 
   void check_id(uint32_t id) const {
     if (id >= count)
-      throw Error(path + ": patch record " + std::to_string(id) + " requested, but the file holds " +
-                  std::to_string(count) + " records");
+      throw Error(path + ": patch record " + std::to_string(id) +
+                  " requested, but the file holds " + std::to_string(count) + " records");
   }
   void read(uint32_t id, PatchRecord& out) const;
 };
@@ -523,9 +532,8 @@ PatchRecordReader::PatchRecordReader(const std::string& path) : impl_(std::make_
                        std::to_string(index_offset) + " need " +
                        std::to_string(index_offset + n * kEntryBytes));
   if (m.size != index_offset + n * kEntryBytes)
-    m.fail(index_offset + n * kEntryBytes,
-           std::to_string(m.size - index_offset - n * kEntryBytes) +
-               " unexpected trailing bytes after the index");
+    m.fail(index_offset + n * kEntryBytes, std::to_string(m.size - index_offset - n * kEntryBytes) +
+                                               " unexpected trailing bytes after the index");
   m.count = uint32_t(n);
   m.index.resize(size_t(n) * kEntryBytes);
   if (n) fileio::pread_all(m.fd, m.index.data(), m.index.size(), index_offset, path);
@@ -567,7 +575,8 @@ void PatchRecordReader::Impl::read(uint32_t id, PatchRecord& out) const {
   Scratch& s = scratch();
   s.compressed.resize(c);
   fileio::pread_all(fd, s.compressed.data(), c, off, path);
-  const uint64_t stored = sum(id), computed = xxh64(s.compressed.data(), c, record_seed(file_id, id));
+  const uint64_t stored = sum(id),
+                 computed = xxh64(s.compressed.data(), c, record_seed(file_id, id));
   if (stored != computed)
     fail(off, where() + ": checksum mismatch (stored " + hex(stored) + ", computed " +
                   hex(computed) + "): the record is damaged");
@@ -584,17 +593,27 @@ void PatchRecordReader::Impl::read(uint32_t id, PatchRecord& out) const {
   s.trim();
 }
 
-uint32_t PatchRecordReader::count() const { return impl_->count; }
-uint64_t PatchRecordReader::file_id() const { return impl_->file_id; }
-const std::string& PatchRecordReader::path() const { return impl_->path; }
-uint64_t PatchRecordReader::file_bytes() const { return impl_->size; }
+uint32_t PatchRecordReader::count() const {
+  return impl_->count;
+}
+uint64_t PatchRecordReader::file_id() const {
+  return impl_->file_id;
+}
+const std::string& PatchRecordReader::path() const {
+  return impl_->path;
+}
+uint64_t PatchRecordReader::file_bytes() const {
+  return impl_->size;
+}
 
 PatchRecord PatchRecordReader::read(uint32_t id) const {
   PatchRecord r;
   impl_->read(id, r);
   return r;
 }
-void PatchRecordReader::read(uint32_t id, PatchRecord& out) const { impl_->read(id, out); }
+void PatchRecordReader::read(uint32_t id, PatchRecord& out) const {
+  impl_->read(id, out);
+}
 
 uint64_t PatchRecordReader::record_bytes(uint32_t id) const {
   impl_->check_id(id);

@@ -35,8 +35,8 @@ namespace {
 std::string temp_root() {
   static const std::string root = [] {
     // Memory-backed when possible: the damage tests rewrite a file over a thousand times.
-    const fs::path base = fs::is_directory("/dev/shm") ? fs::path("/dev/shm")
-                                                        : fs::temp_directory_path();
+    const fs::path base =
+        fs::is_directory("/dev/shm") ? fs::path("/dev/shm") : fs::temp_directory_path();
     std::string r = (base / ("specstream_records_test_" + std::to_string(::getpid()))).string();
     fs::remove_all(r);
     fs::create_directories(r);
@@ -76,11 +76,16 @@ void put(std::vector<uint8_t>& v, size_t at, T x) {
 // Any bit pattern at all, often the awkward ones: NaN payloads, -0, infinities, subnormals.
 double wild_double(std::mt19937_64& rng) {
   switch (rng() % 8) {
-    case 0: return std::bit_cast<double>(rng());
-    case 1: return -0.0;
-    case 2: return std::numeric_limits<double>::infinity();
-    case 3: return std::numeric_limits<double>::denorm_min();
-    default: return std::uniform_real_distribution<double>(-1e6, 1e6)(rng);
+    case 0:
+      return std::bit_cast<double>(rng());
+    case 1:
+      return -0.0;
+    case 2:
+      return std::numeric_limits<double>::infinity();
+    case 3:
+      return std::numeric_limits<double>::denorm_min();
+    default:
+      return std::uniform_real_distribution<double>(-1e6, 1e6)(rng);
   }
 }
 
@@ -98,8 +103,8 @@ void random_grid(std::mt19937_64& rng, sda::HeightGrid& g, int nu, int nv) {
 PatchRecord random_record(std::mt19937_64& rng, uint32_t id) {
   PatchRecord r;
   r.id = id;
-  for (Eigen::Vector3d* v : {&r.frame.origin, &r.frame.axis_u, &r.frame.axis_v, &r.frame.axis_n,
-                             &r.cone.axis})
+  for (Eigen::Vector3d* v :
+       {&r.frame.origin, &r.frame.axis_u, &r.frame.axis_v, &r.frame.axis_n, &r.cone.axis})
     for (int k = 0; k < 3; ++k) (*v)[k] = wild_double(rng);
   r.interior = {wild_double(rng), wild_double(rng), wild_double(rng), wild_double(rng)};
   r.extended = {wild_double(rng), wild_double(rng), wild_double(rng), wild_double(rng)};
@@ -306,7 +311,7 @@ TEST(PatchRecords, WriterRejectsBadRecords) {
   EXPECT_THROW(w.append(r), Error);
   r.grid.h.resize(9);
   EXPECT_EQ(w.count(), 0u);
-  w.append(r);  // the rejected attempts left nothing behind
+  w.append(r);                       // the rejected attempts left nothing behind
   EXPECT_THROW(w.append(r), Error);  // id 0 again
   r.id = 1;
   w.append(r);
@@ -370,8 +375,8 @@ TEST(PatchRecords, InjectedFaultsLeaveNothing) {
       what = e.what();
     }
     fileio::disarm_faults();
-    EXPECT_NE(what.find(path), std::string::npos) << "op " << int(c.op) << " #" << c.nth << ": "
-                                                  << what;
+    EXPECT_NE(what.find(path), std::string::npos)
+        << "op " << int(c.op) << " #" << c.nth << ": " << what;
     EXPECT_EQ(read_bytes(path), old_bytes);
     size_t files = 0;
     for (const auto& e : fs::directory_iterator(dir)) files += e.is_regular_file();
@@ -433,8 +438,8 @@ TEST(PatchRecords, TruncationAndTrailingBytes) {
   const std::string good = dir + "/good.rec", bad = dir + "/bad.rec";
   write_file(good, random_records(7, 8));
   const auto bytes = read_bytes(good);
-  std::vector<size_t> lengths = {0, 1, 8, 63, 64, 65, bytes.size() / 2, bytes.size() - 32,
-                                 bytes.size() - 1};
+  std::vector<size_t> lengths = {
+      0, 1, 8, 63, 64, 65, bytes.size() / 2, bytes.size() - 32, bytes.size() - 1};
   for (size_t n : lengths) {
     write_bytes(bad, bytes, n);
     const std::string what = error_of([&] { PatchRecordReader r(bad); });
@@ -510,18 +515,22 @@ TEST(PatchRecords, CraftedLengthsNeverAllocate) {
       {"neighbour count huge", set32(304, 0xFFFFFFFFu), "count exceeds"},
       {"overlap count 2^62", set64(312, uint64_t(1) << 62), "count exceeds"},
       {"overlap bytes 2^64-1", set64(320, ~uint64_t(0)), "do not add up"},
-      {"overlap bytes shifted", [&](auto& raw) {
+      {"overlap bytes shifted",
+       [&](auto& raw) {
          put<uint64_t>(raw, 320, get<uint64_t>(raw, 320) - 1);
          put<uint32_t>(raw, 308, get<uint32_t>(raw, 308) + 1);
-       }, "not a valid varint"},
+       },
+       "not a valid varint"},
       {"record id", set32(0, 5), "holds record id 5"},
       {"flags", set32(4, 1), "unknown flags"},
-      {"non-canonical varint", [&](auto& raw) {
+      {"non-canonical varint",
+       [&](auto& raw) {
          // The last neighbour varint (one byte) becomes 0x80 0x00 (one extra byte).
          raw.back() |= 0x80;
          raw.push_back(0);
          put<uint32_t>(raw, 308, get<uint32_t>(raw, 308) + 1);
-       }, "not a valid varint"},
+       },
+       "not a valid varint"},
       {"truncated record", [&](auto& raw) { raw.resize(100); }, "impossible"},
   };
   for (const Case& c : cases) {
@@ -590,8 +599,7 @@ TEST(PatchRecords, TypicalRecordSizeAndReadTime) {
   std::cout << "[ typical ] 3000 interior pts, 60x60 grid, 48x48 weight, 2000 overlap ids, "
                "12 neighbours\n"
             << "[ typical ] record: " << per_patch << " B/patch in the file (decoded "
-            << raw_per_patch << " B, naive " << naive << " B, ratio " << naive / per_patch
-            << ")\n"
+            << raw_per_patch << " B, naive " << naive << " B, ratio " << naive / per_patch << ")\n"
             << "[ typical ] file / raw points described: " << per_patch / store_raw
             << " of 24-byte store points, " << per_patch / in_memory << " of "
             << sizeof(specstream::Point) << "-byte Points\n"
@@ -603,4 +611,29 @@ TEST(PatchRecords, TypicalRecordSizeAndReadTime) {
   EXPECT_LT(raw_per_patch, naive - 5 * 2000);
   EXPECT_LT(per_patch, 0.9 * naive);
   EXPECT_LT(per_patch / store_raw, 0.25);
+}
+
+TEST(PatchRecords, LargeRecordRoundTrips) {
+  // Far beyond a typical patch: a 1500 x 1500 grid (9 MB of floats) and 2 million overlap ids
+  // with gaps of many varint lengths, between two small records.
+  const std::string path = fresh_dir("large") + "/p.rec";
+  std::mt19937_64 rng(12);
+  std::vector<PatchRecord> recs = random_records(13, 3);
+  PatchRecord& big = recs[1];
+  random_grid(rng, big.grid, 1500, 1500);
+  big.overlap_ids.clear();
+  uint64_t o = 0;
+  for (int i = 0; i < 2000000; ++i) {
+    big.overlap_ids.push_back(o);
+    o += 1 + (rng() >> (20 + rng() % 44));  // gaps of 1 to 2^44: every varint length up to 7
+  }
+  write_file(path, recs);
+  PatchRecordReader r(path);
+  PatchRecord out;
+  for (uint32_t id : {1u, 0u, 2u, 1u}) {
+    r.read(id, out);
+    ASSERT_TRUE(identical(out, recs[id])) << id;
+  }
+  EXPECT_GT(r.record_raw_bytes(1), 9000000u);
+  EXPECT_TRUE(r.verify().empty());
 }

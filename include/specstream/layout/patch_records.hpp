@@ -52,9 +52,9 @@ struct PatchRecord {
   sda::Rect2 interior, extended;  // in the frame's (u, v)
   double spacing = 0;             // local point spacing, model units
   geom::NormalCone cone;
-  double sda_rms = 0;             // RMS residual of the SDA fit, model units
-  sda::HeightGrid grid;           // the SDA height grid over `extended` (unfiltered)
-  sda::HeightGrid weight;         // the blending function over `extended`
+  double sda_rms = 0;                       // RMS residual of the SDA fit, model units
+  sda::HeightGrid grid;                     // the SDA height grid over `extended` (unfiltered)
+  sda::HeightGrid weight;                   // the blending function over `extended`
   std::vector<PointRange> interior_ranges;  // the patch's own points, ascending, disjoint
   std::vector<uint64_t> overlap_ids;        // store indices of overlap samples, ascending
   std::vector<uint32_t> neighbours;         // patch ids, ascending
