@@ -1,2 +1,3 @@
-specstream_add_module(pipeline SOURCES spectral_model.cpp patch_stages.cpp
-  DEPENDS core geom layout sda spectral blend)
+specstream_add_module(pipeline SOURCES spectral_model.cpp patch_stages.cpp engine.cpp
+  DEPENDS core geom io store bsp layout sda spectral blend
+  PUBLIC_LIBS nlohmann_json::nlohmann_json)

@@ -1,4 +1,5 @@
-// `specstream filter IN OUT --filter SPEC`: the spectral pipeline on a model held in memory.
+// `specstream filter IN OUT --filter SPEC`: the spectral pipeline, in memory for a point file or
+// store, out of core for a laid-out job directory.
 #include <chrono>
 #include <cmath>
 #include <cstdio>
@@ -14,12 +15,61 @@ namespace specstream::cli {
 namespace {
 
 struct FilterOptions {
-  std::string input, output, report;
+  std::string input, output, report, memory;
   std::vector<std::string> filters;
   bool ascii = false, strict = false;
-  uint32_t leaf_min = 25, leaf_max = 100, max_patch_points = 4000;
-  double max_patch_extent = 0, max_aperture_deg = 90, overlap = 0.1, kappa = 1.0;
+  pipeline::EngineParams engine;
 };
+
+std::vector<spectral::FilterSpec> parse_filters(const std::vector<std::string>& texts) {
+  std::vector<spectral::FilterSpec> specs;
+  for (const auto& f : texts)
+    for (auto& s : spectral::parse_filter_chain(f)) specs.push_back(s);
+  if (specs.empty()) specs.push_back(spectral::parse_filter("gaussian"));
+  return specs;
+}
+
+std::string filter_text(const std::vector<spectral::FilterSpec>& specs) {
+  std::string t;
+  for (const auto& s : specs) t += (t.empty() ? "" : ";") + s.text;
+  return t;
+}
+
+// A laid-out job: the out-of-core engine, streaming, in bounded memory.
+void run_job_filter(const FilterOptions& o) {
+  const auto specs = parse_filters(o.filters);
+  pipeline::EngineParams engine = o.engine;
+  apply_memory_option(o.memory, engine);
+  auto r = pipeline::filter_job(o.input, o.output, spectral::FilterChain(specs), engine, o.ascii);
+  char line[256];
+  std::snprintf(line, sizeof line,
+                "filter: %llu points, %u patches, filter %s: %.2f s (%.2f M points/s), peak "
+                "private memory %s (budget %s), %llu normals refitted",
+                static_cast<unsigned long long>(r.points), r.patches, filter_text(specs).c_str(),
+                r.seconds, r.points / r.seconds / 1e6, format_bytes(r.peak_private).c_str(),
+                format_bytes(engine.memory).c_str(),
+                static_cast<unsigned long long>(r.refitted_normals));
+  note(line);
+  if (!o.report.empty()) {
+    nlohmann::ordered_json j;
+    j["command"] = "filter";
+    j["version"] = SPECSTREAM_VERSION;
+    j["job"] = o.input;
+    j["output"] = o.output;
+    j["filter"] = filter_text(specs);
+    j["points_in"] = r.points;
+    j["points_out"] = r.points;
+    j["patches"] = r.patches;
+    j["surfaces_computed"] = r.surfaces_computed;
+    j["refitted_normals"] = r.refitted_normals;
+    j["seconds"]["total"] = r.seconds;
+    j["points_per_second"] = r.points / r.seconds;
+    j["peak_private_memory_bytes"] = r.peak_private;
+    j["memory_budget_bytes"] = engine.memory;
+    j["threads"] = global_options().threads;
+    write_report(o.report, j);
+  }
+}
 
 nlohmann::ordered_json times_json(const pipeline::StageTimes& pre, const pipeline::StageTimes& run) {
   nlohmann::ordered_json t;
@@ -37,21 +87,11 @@ nlohmann::ordered_json times_json(const pipeline::StageTimes& pre, const pipelin
 
 void run_filter(const FilterOptions& o) {
   ThreadLimit threads;
+  if (pipeline::is_job(o.input)) return run_job_filter(o);
   using Clock = std::chrono::steady_clock;
   const auto t_start = Clock::now();
-  std::vector<spectral::FilterSpec> specs;
-  for (const auto& f : o.filters)
-    for (auto& s : spectral::parse_filter_chain(f)) specs.push_back(s);
-  if (specs.empty()) specs.push_back(spectral::parse_filter("gaussian"));
-
-  pipeline::SpectralParams params;
-  params.layout.leaf_min = o.leaf_min;
-  params.layout.leaf_max = o.leaf_max;
-  params.layout.max_patch_points = o.max_patch_points;
-  params.layout.max_patch_extent = o.max_patch_extent;
-  params.layout.max_aperture = o.max_aperture_deg * M_PI / 180.0;
-  params.overlap = o.overlap;
-  params.kappa = o.kappa;
+  const auto specs = parse_filters(o.filters);
+  const pipeline::SpectralParams& params = o.engine.spectral;
 
   auto t0 = Clock::now();
   LoadedCloud cloud = load_points(o.input, o.strict);
@@ -76,8 +116,7 @@ void run_filter(const FilterOptions& o) {
                          stats.times.spectral + stats.times.inverse_dft +
                          stats.times.reconstruction;
   const MemoryUse mem = read_memory_use();
-  std::string filter_text;
-  for (const auto& s : specs) filter_text += (filter_text.empty() ? "" : ";") + s.text;
+  const std::string text = filter_text(specs);
   char line[512];
   std::snprintf(line, sizeof line,
                 "filter: %zu points, %u patches (%.0f points/patch), filter %s\n"
@@ -86,7 +125,7 @@ void run_filter(const FilterOptions& o) {
                 "  pipeline %.2fs (%.2f M points/s), read %.2fs, write %.2fs, total %.2fs; "
                 "peak memory %s; %llu normals refitted",
                 out.size(), ms.patches, double(out.size()) / std::max(1u, ms.patches),
-                filter_text.c_str(), pt.clustering, pt.merging, pt.sda, pt.dft,
+                text.c_str(), pt.clustering, pt.merging, pt.sda, pt.dft,
                 pt.blend_functions, stats.times.spectral, stats.times.inverse_dft,
                 stats.times.reconstruction, compute, out.size() / compute / 1e6, t_read, t_write,
                 total, format_bytes(mem.peak_rss).c_str(),
@@ -99,7 +138,7 @@ void run_filter(const FilterOptions& o) {
     r["version"] = SPECSTREAM_VERSION;
     r["input"] = o.input;
     r["output"] = o.output;
-    r["filter"] = filter_text;
+    r["filter"] = text;
     r["points_in"] = cloud.points.size() + cloud.dropped;
     r["points_dropped"] = cloud.dropped;
     r["points_out"] = out.size();
@@ -119,13 +158,13 @@ void run_filter(const FilterOptions& o) {
     r["points_per_second_pipeline"] = out.size() / compute;
     r["peak_memory_bytes"] = mem.peak_rss;
     nlohmann::ordered_json p;
-    p["leaf_min"] = o.leaf_min;
-    p["leaf_max"] = o.leaf_max;
-    p["max_patch_points"] = o.max_patch_points;
-    p["max_patch_extent"] = o.max_patch_extent;
-    p["max_aperture_degrees"] = o.max_aperture_deg;
-    p["overlap"] = o.overlap;
-    p["kappa"] = o.kappa;
+    p["leaf_min"] = params.layout.leaf_min;
+    p["leaf_max"] = params.layout.leaf_max;
+    p["max_patch_points"] = params.layout.max_patch_points;
+    p["max_patch_extent"] = params.layout.max_patch_extent;
+    p["max_aperture_degrees"] = params.layout.max_aperture * 180.0 / M_PI;
+    p["overlap"] = params.overlap;
+    p["kappa"] = params.kappa;
     p["threads"] = global_options().threads;
     r["parameters"] = p;
     write_report(o.report, r);
@@ -135,7 +174,7 @@ void run_filter(const FilterOptions& o) {
 CommandRegistration reg("filter", 50, [](CLI::App& app) {
   auto o = std::make_shared<FilterOptions>();
   auto* sub = app.add_subcommand("filter", "Spectral filtering of a point set with normals");
-  sub->add_option("input", o->input, "Input point file (.ply .xyz .pts .off) or store")->required();
+  sub->add_option("input", o->input, "Input point file (.ply .xyz .pts .off), store, or laid-out job directory")->required();
   sub->add_option("output", o->output, "Output point file (.ply or .xyz)")->required();
   sub->add_option("-f,--filter", o->filters,
                   "Filter, repeatable or ';'-separated (default: gaussian)\n" +
@@ -143,27 +182,13 @@ CommandRegistration reg("filter", 50, [](CLI::App& app) {
   sub->add_option("--report", o->report, "Write a JSON run report here");
   sub->add_flag("--ascii", o->ascii, "Write ASCII PLY");
   sub->add_flag("--strict", o->strict, "Reject points with invalid coordinates or normals");
-  sub->add_option("--leaf-min", o->leaf_min, "Target minimum points per leaf patch")
-      ->capture_default_str();
-  sub->add_option("--leaf-max", o->leaf_max, "Maximum points per leaf patch")
-      ->capture_default_str();
-  sub->add_option("--max-patch-points", o->max_patch_points, "Maximum points per patch")
-      ->capture_default_str();
-  sub->add_option("--max-patch-extent", o->max_patch_extent,
-                  "Maximum patch box diagonal in model units (0 = none)")
-      ->capture_default_str();
-  sub->add_option("--max-aperture", o->max_aperture_deg, "Normal cone aperture bound, degrees")
-      ->capture_default_str()
-      ->check(CLI::Range(1.0, 179.0));
-  sub->add_option("--overlap", o->overlap, "Patch overlap as a fraction of its size")
-      ->capture_default_str()
-      ->check(CLI::Range(0.0, 1.0));
-  sub->add_option("--kappa", o->kappa, "SDA grid oversampling factor")
-      ->capture_default_str()
-      ->check(CLI::Range(0.1, 8.0));
+  add_layout_options(sub, o->engine, o->memory);
   sub->footer(
+      "A point file or store is processed in memory; a job directory made by `specstream layout`\n"
+      "is processed out of core, streaming, within --memory.\n"
       "Examples:\n"
       "  specstream filter noisy.ply smooth.ply --filter gaussian\n"
+      "  specstream filter scan.job smooth.ply --filter gaussian --memory 512MiB\n"
       "  specstream filter scan.ply out.ply --filter 'gaussian:wavelength=6s' --report r.json\n"
       "  specstream filter blurred.ply restored.ply --filter 'wiener:blur=1.5s'");
   sub->callback([o] { run_filter(*o); });

@@ -6,6 +6,7 @@
 #include "command.hpp"
 #include "specstream/core/error.hpp"
 #include "specstream/core/file_io.hpp"
+#include "specstream/core/units.hpp"
 #include "specstream/io/point_stream.hpp"
 #include "specstream/store/store.hpp"
 
@@ -68,6 +69,45 @@ void write_report(const std::string& path, const nlohmann::ordered_json& report)
 
 void note(const std::string& line) {
   if (!global_options().quiet) std::cerr << line << "\n";
+}
+
+}  // namespace specstream::cli
+
+// ---- options shared by layout, filter and run ---------------------------------------------
+namespace specstream::cli {
+
+void add_layout_options(CLI::App* sub, pipeline::EngineParams& p, std::string& memory_text) {
+  auto& l = p.spectral.layout;
+  sub->add_option("--leaf-min", l.leaf_min, "Target minimum points per leaf patch")
+      ->capture_default_str();
+  sub->add_option("--leaf-max", l.leaf_max, "Maximum points per leaf patch")->capture_default_str();
+  sub->add_option("--max-patch-points", l.max_patch_points, "Maximum points per patch")
+      ->capture_default_str();
+  sub->add_option("--max-patch-extent", l.max_patch_extent,
+                  "Maximum patch box diagonal in model units (0 = none)")
+      ->capture_default_str();
+  sub->add_option_function<double>(
+         "--max-aperture", [&l](double deg) { l.max_aperture = deg * M_PI / 180.0; },
+         "Normal cone aperture bound, degrees (default 90)")
+      ->check(CLI::Range(1.0, 179.0));
+  sub->add_option("--overlap", p.spectral.overlap, "Patch overlap as a fraction of its size")
+      ->capture_default_str()
+      ->check(CLI::Range(0.0, 1.0));
+  sub->add_option("--kappa", p.spectral.kappa, "SDA grid oversampling factor")
+      ->capture_default_str()
+      ->check(CLI::Range(0.1, 8.0));
+  sub->add_option("--block-points", p.block_points,
+                  "Points per BSP block of the out-of-core layout (a layout parameter)")
+      ->capture_default_str()
+      ->check(CLI::Range(1024u, 1u << 26));
+  sub->add_option("--memory", memory_text,
+                  "Memory budget for caches and patches in flight, e.g. 512MiB (default 1GiB)");
+}
+
+void apply_memory_option(const std::string& memory_text, pipeline::EngineParams& params) {
+  if (!memory_text.empty()) params.memory = parse_byte_size(memory_text);
+  if (params.memory < (16ull << 20))
+    throw UsageError("--memory " + memory_text + " is too small: at least 16MiB");
 }
 
 }  // namespace specstream::cli

@@ -4,12 +4,15 @@
 
 #include <tbb/global_control.h>
 
+#include <CLI/CLI.hpp>
+
 #include <memory>
 #include <nlohmann/json.hpp>
 #include <string>
 #include <vector>
 
 #include "specstream/geom/point.hpp"
+#include "specstream/pipeline/engine.hpp"
 
 namespace specstream::cli {
 
@@ -42,5 +45,16 @@ void write_report(const std::string& path, const nlohmann::ordered_json& report)
 
 // Prints a line to stderr unless --quiet.
 void note(const std::string& line);
+
+}  // namespace specstream::cli
+
+// ---- options shared by layout, filter and run ---------------------------------------------
+namespace specstream::cli {
+
+// Layout and SDA parameters (--leaf-min ... --kappa), bound to `params.spectral`, and
+// --block-points; `memory_text` receives --memory (parsed by engine_memory()).
+void add_layout_options(CLI::App* sub, pipeline::EngineParams& params, std::string& memory_text);
+// Parses the --memory text ("1GiB" default) into params.memory (UsageError on bad text).
+void apply_memory_option(const std::string& memory_text, pipeline::EngineParams& params);
 
 }  // namespace specstream::cli

@@ -1,0 +1,74 @@
+// The out-of-core engine: the spectral pipeline over a point store of any size in bounded memory.
+//
+// Preprocessing (`layout_job`) turns an input store into a job directory:
+//   bsp.store/     the input reordered by an out-of-core longest-axis BSP into fixed-size blocks
+//   blocks.bin     the top BSP tree above the blocks
+//   points.store/  the points again, each block laid out patch by patch (a patch's interior is
+//                  one contiguous range; patches in BSP order)
+//   patches.rec    one record per patch: frame, boxes, SDA grid, blending function, interior
+//                  range, overlap ids, neighbours
+//   layout.json    the parameters the layout was made with
+// Clustering and merging run inside each block in core; neighbours are found across block
+// borders too, so overlaps and blending cross them. The layout depends on the input and the
+// layout parameters only, never on the memory budget or the thread count.
+//
+// Processing (`filter_job`) streams patches through a oneTBB flow graph, one message per patch
+// in BSP order behind a limiter: load record -> forward FFT -> filter -> inverse FFT -> blend
+// with the neighbours' filtered surfaces (from a bounded cache, or recomputed) -> an ordered
+// writer (sequencer). Output point k is point k of points.store. Every cache and the number of
+// patches in flight are sized from the memory budget; the bytes written never depend on it.
+#pragma once
+
+#include <cstdint>
+#include <string>
+
+#include "specstream/pipeline/spectral_model.hpp"
+
+namespace specstream::pipeline {
+
+struct EngineParams {
+  SpectralParams spectral;
+  uint32_t block_points = 131072;  // points per BSP block (a layout parameter)
+  uint64_t memory = 1ull << 30;    // budget for private memory (bytes)
+};
+
+// How the budget is shared out.
+struct MemoryPlan {
+  uint64_t chunk_cache = 0;    // decoded store chunks
+  uint64_t surface_cache = 0;  // filtered patch surfaces (processing) / records (layout)
+  uint64_t bsp_buffers = 0;    // out-of-core BSP passes
+  uint32_t in_flight = 0;      // patches in the flow graph at once
+};
+MemoryPlan plan_memory(uint64_t budget, int threads);
+
+struct LayoutReport {
+  uint64_t points = 0;
+  uint32_t blocks = 0, patches = 0;
+  uint64_t cross_block_pairs = 0;  // neighbour pairs whose patches lie in different blocks
+  uint64_t overlap_points = 0;
+  double seconds_bsp = 0, seconds_clustering = 0, seconds_merging = 0, seconds_neighbours = 0,
+         seconds_records = 0, seconds_total = 0;
+  uint64_t peak_private = 0;  // largest RssAnon seen while it ran (bytes)
+  uint64_t disk_bytes = 0;    // size of the job directory
+};
+
+struct FilterReport {
+  uint64_t points = 0;
+  uint32_t patches = 0;
+  uint64_t refitted_normals = 0;
+  uint64_t surfaces_computed = 0;  // filtered surfaces made (>= patches; the rest came cached)
+  double seconds = 0;
+  uint64_t peak_private = 0;
+};
+
+// Builds the job directory from a point store with normals (replacing an earlier layout).
+LayoutReport layout_job(const std::string& input_store, const std::string& job_dir,
+                        const EngineParams& params);
+bool is_job(const std::string& dir);
+
+// Filters a laid-out job into `output` (.ply / .xyz), streaming.
+FilterReport filter_job(const std::string& job_dir, const std::string& output,
+                        const spectral::FilterChain& chain, const EngineParams& params,
+                        bool ascii = false);
+
+}  // namespace specstream::pipeline
