@@ -6,6 +6,7 @@
 #include <gtest/gtest.h>
 #include <lz4.h>
 #include <tbb/parallel_for.h>
+#include <time.h>
 #include <unistd.h>
 
 #include <algorithm>
@@ -590,11 +591,19 @@ TEST(PatchRecords, TypicalRecordSizeAndReadTime) {
 
   PatchRecord out;
   const int reps = 2000;
+  // Wall time and this thread's CPU time (the machine may be shared; CPU time is the cost).
+  auto cpu_us = [] {
+    timespec ts{};
+    clock_gettime(CLOCK_THREAD_CPUTIME_ID, &ts);
+    return ts.tv_sec * 1e6 + ts.tv_nsec * 1e-3;
+  };
+  const double c0 = cpu_us();
   const auto t0 = std::chrono::steady_clock::now();
   for (int k = 0; k < reps; ++k) r.read(uint32_t(k % kN), out);
   const double us =
       std::chrono::duration<double, std::micro>(std::chrono::steady_clock::now() - t0).count() /
       reps;
+  const double cpu = (cpu_us() - c0) / reps;
   ASSERT_TRUE(identical(out, recs[(reps - 1) % kN]));
   std::cout << "[ typical ] 3000 interior pts, 60x60 grid, 48x48 weight, 2000 overlap ids, "
                "12 neighbours\n"
@@ -603,10 +612,11 @@ TEST(PatchRecords, TypicalRecordSizeAndReadTime) {
             << "[ typical ] file / raw points described: " << per_patch / store_raw
             << " of 24-byte store points, " << per_patch / in_memory << " of "
             << sizeof(specstream::Point) << "-byte Points\n"
-            << "[ typical ] read(): " << us << " us per record (" << per_patch / us
-            << " MB/s compressed)\n";
+            << "[ typical ] read(): " << us << " us wall, " << cpu << " us CPU per record ("
+            << per_patch / cpu << " MB/s compressed, " << raw_per_patch / cpu << " MB/s decoded)\n";
   RecordProperty("bytes_per_patch", std::to_string(per_patch));
   RecordProperty("read_us", std::to_string(us));
+  RecordProperty("read_cpu_us", std::to_string(cpu));
   // Overlap ids in runs cost ~1 byte each instead of 8; the record is far smaller than the points.
   EXPECT_LT(raw_per_patch, naive - 5 * 2000);
   EXPECT_LT(per_patch, 0.9 * naive);
