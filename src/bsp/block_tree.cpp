@@ -43,12 +43,23 @@ std::string hex(uint64_t v) {
   return buf;
 }
 
-uint64_t node_offset(size_t i) { return kHeaderBytes + uint64_t(kNodeBytes) * i; }
+uint64_t node_offset(size_t i) {
+  return kHeaderBytes + uint64_t(kNodeBytes) * i;
+}
 
 // Offsets of node fields inside a node record (docs/bsp-format.md §2.2).
 enum NodeField : uint32_t {
-  kLo = 0, kHi = 24, kSplit = 48, kBegin = 56, kEnd = 64, kAxis = 72, kLeft = 76, kRight = 80,
-  kParent = 84, kBlock = 88, kNodeReserved = 92
+  kLo = 0,
+  kHi = 24,
+  kSplit = 48,
+  kBegin = 56,
+  kEnd = 64,
+  kAxis = 72,
+  kLeft = 76,
+  kRight = 80,
+  kParent = 84,
+  kBlock = 88,
+  kNodeReserved = 92
 };
 
 // Reports a violation at (node, field) or, with node < 0, at a header/block-table offset.
@@ -57,9 +68,10 @@ using Fail = std::function<void(int64_t node, uint64_t field_or_offset, const st
 void check_tree(const BlockTree& t, const Fail& fail) {
   const size_t nn = t.nodes.size(), nb = t.blocks.size();
   if ((t.points == 0) != (nn == 0) || (nn == 0) != (nb == 0))
-    fail(-1, 16, "point, node and block counts disagree about an empty tree (points " +
-                     std::to_string(t.points) + ", nodes " + std::to_string(nn) + ", blocks " +
-                     std::to_string(nb) + ")");
+    fail(-1, 16,
+         "point, node and block counts disagree about an empty tree (points " +
+             std::to_string(t.points) + ", nodes " + std::to_string(nn) + ", blocks " +
+             std::to_string(nb) + ")");
   if (t.attributes & ~uint32_t(7)) fail(-1, 24, "unknown attribute bits");
   if (t.params.block_points == 0) fail(-1, 28, "block_points is 0");
   if (t.params.chunk_points == 0 || t.params.chunk_points > kMaxChunkPoints)
@@ -67,8 +79,9 @@ void check_tree(const BlockTree& t, const Fail& fail) {
   if (t.params.order_leaf_points == 0) fail(-1, 36, "order_leaf_points is 0");
   if (nn == 0) return;
   if (nn != 2 * nb - 1)
-    fail(-1, 56, "node count " + std::to_string(nn) + " is not 2 x blocks - 1 (" +
-                     std::to_string(nb) + " blocks)");
+    fail(-1, 56,
+         "node count " + std::to_string(nn) + " is not 2 x blocks - 1 (" + std::to_string(nb) +
+             " blocks)");
   std::vector<uint8_t> referenced(nn, 0);
   for (size_t i = 0; i < nn; ++i) {
     const BlockNode& d = t.nodes[i];
@@ -78,8 +91,9 @@ void check_tree(const BlockTree& t, const Fail& fail) {
         fail(id, kLo, "box is not finite or has lo > hi");
     }
     if (d.begin >= d.end || d.end > t.points)
-      fail(id, kBegin, "point range [" + std::to_string(d.begin) + ", " + std::to_string(d.end) +
-                           ") is empty or beyond " + std::to_string(t.points) + " points");
+      fail(id, kBegin,
+           "point range [" + std::to_string(d.begin) + ", " + std::to_string(d.end) +
+               ") is empty or beyond " + std::to_string(t.points) + " points");
     if (i == 0) {
       if (d.parent != -1) fail(id, kParent, "root has a parent");
       if (d.begin != 0 || d.end != t.points) fail(id, kBegin, "root does not cover every point");
@@ -91,8 +105,9 @@ void check_tree(const BlockTree& t, const Fail& fail) {
       if (d.block < 0 || size_t(d.block) >= nb || t.blocks[size_t(d.block)] != i)
         fail(id, kBlock, "block id does not match the block table");
       if (d.count() > t.params.block_points)
-        fail(id, kBegin, "block holds " + std::to_string(d.count()) + " points, more than " +
-                             std::to_string(t.params.block_points));
+        fail(id, kBegin,
+             "block holds " + std::to_string(d.count()) + " points, more than " +
+                 std::to_string(t.params.block_points));
       if (d.split != 0) fail(id, kSplit, "block node has a split value");
     } else {
       if (d.axis < 0 || d.axis > 2) fail(id, kAxis, "axis " + std::to_string(d.axis));
@@ -100,8 +115,9 @@ void check_tree(const BlockTree& t, const Fail& fail) {
       if (d.left != int32_t(i + 1) || d.right <= d.left || size_t(d.right) >= nn)
         fail(id, kLeft, "children are not in depth-first pre-order");
       if (d.count() <= t.params.block_points)
-        fail(id, kBegin, "inner node of " + std::to_string(d.count()) +
-                             " points (at most block_points must be a block)");
+        fail(id, kBegin,
+             "inner node of " + std::to_string(d.count()) +
+                 " points (at most block_points must be a block)");
       const BlockNode& l = t.nodes[size_t(d.left)];
       const BlockNode& r = t.nodes[size_t(d.right)];
       if (referenced[size_t(d.left)] || referenced[size_t(d.right)])
@@ -110,8 +126,7 @@ void check_tree(const BlockTree& t, const Fail& fail) {
       if (l.parent != int32_t(i) || r.parent != int32_t(i))
         fail(id, kLeft, "children do not name this node as parent");
       const uint64_t n = d.count();
-      if (l.begin != d.begin || l.end != r.begin || r.end != d.end ||
-          l.count() != n - n / 2)
+      if (l.begin != d.begin || l.end != r.begin || r.end != d.end || l.count() != n - n / 2)
         fail(id, kBegin, "children do not split the range as ceil(n/2) + floor(n/2)");
       if (!std::isfinite(d.split)) fail(id, kSplit, "split is not finite");
       Box3 u = l.box;
@@ -177,8 +192,9 @@ std::vector<uint8_t> serialize(const BlockTree& t) {
 }  // namespace
 
 uint32_t BlockTree::block_of(uint64_t index) const {
-  if (index >= points) throw Error("block_of: point " + std::to_string(index) + " beyond " +
-                                   std::to_string(points) + " points");
+  if (index >= points)
+    throw Error("block_of: point " + std::to_string(index) + " beyond " + std::to_string(points) +
+                " points");
   // First block whose end is beyond `index`.
   const auto it = std::upper_bound(blocks.begin(), blocks.end(), index,
                                    [&](uint64_t i, uint32_t node) { return i < nodes[node].end; });

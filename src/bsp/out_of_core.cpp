@@ -47,7 +47,9 @@ struct Key {
 inline bool operator<(const Key& a, const Key& b) {
   return a.x < b.x || (a.x == b.x && a.idx < b.idx);
 }
-inline bool operator<=(const Key& a, const Key& b) { return !(b < a); }
+inline bool operator<=(const Key& a, const Key& b) {
+  return !(b < a);
+}
 inline auto by_key(int axis) {
   return [axis](const Rec& a, const Rec& b) {
     return a.pt.p[axis] < b.pt.p[axis] || (a.pt.p[axis] == b.pt.p[axis] && a.idx < b.idx);
@@ -103,14 +105,14 @@ struct Accounting {
 };
 
 struct Budget {
-  uint64_t io_bytes = 0;       // one read buffer, and each of the two partition write buffers
-  uint64_t hist_bytes = 0;     // all histograms, including pending ones on the recursion path
-  uint64_t input_bytes = 0;    // the input store's chunk decode buffers
-  uint64_t writer_bytes = 0;   // the output store writer's batches
+  uint64_t io_bytes = 0;      // one read buffer, and each of the two partition write buffers
+  uint64_t hist_bytes = 0;    // all histograms, including pending ones on the recursion path
+  uint64_t input_bytes = 0;   // the input store's chunk decode buffers
+  uint64_t writer_bytes = 0;  // the output store writer's batches
   uint32_t writer_batch = 1;
-  uint64_t block_bytes = 0;    // scratch of one block's in-core BSP order
-  uint64_t reserved = 0;       // sum of the above
-  uint64_t core_bytes = 0;     // in-core node records / selection keys (the rest)
+  uint64_t block_bytes = 0;  // scratch of one block's in-core BSP order
+  uint64_t reserved = 0;     // sum of the above
+  uint64_t core_bytes = 0;   // in-core node records / selection keys (the rest)
 };
 
 uint64_t block_scratch_bytes(const BlockParams& p) {
@@ -151,9 +153,8 @@ class TempDir {
   explicit TempDir(const std::string& parent) {
     static std::atomic<uint64_t> counter{0};
     fileio::make_dirs(parent);
-    path_ = (std::filesystem::path(parent) /
-             ("specstream-bsp." + std::to_string(::getpid()) + "." +
-              std::to_string(counter.fetch_add(1))))
+    path_ = (std::filesystem::path(parent) / ("specstream-bsp." + std::to_string(::getpid()) + "." +
+                                              std::to_string(counter.fetch_add(1))))
                 .string();
     std::error_code ec;
     std::filesystem::remove_all(path_, ec);

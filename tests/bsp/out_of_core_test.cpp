@@ -49,8 +49,8 @@ namespace {
 constexpr uint64_t kMiB = 1ull << 20;
 
 fs::path scratch(const std::string& name) {
-  const fs::path p = fs::temp_directory_path() /
-                     ("specstream_ooc_" + name + "_" + std::to_string(::getpid()));
+  const fs::path p =
+      fs::temp_directory_path() / ("specstream_ooc_" + name + "_" + std::to_string(::getpid()));
   fs::remove_all(p);
   fs::create_directories(p);
   return p;
@@ -246,11 +246,12 @@ TEST(OutOfCoreBsp, StreamedBuildKeepsEveryPointAndInvariants) {
   EXPECT_EQ(b.tree.block_count(), 64u);
   EXPECT_EQ(b.stats.out_of_core_nodes, 63u);
   EXPECT_LE(b.stats.peak_buffer_bytes, need);
-  std::printf("[ stats    ] %u passes, %llu MB read, %llu MB written, peak buffers %.1f MiB "
-              "(budget %.1f MiB)\n",
-              b.stats.passes, (unsigned long long)(b.stats.bytes_read >> 20),
-              (unsigned long long)(b.stats.bytes_written >> 20),
-              double(b.stats.peak_buffer_bytes) / kMiB, double(need) / kMiB);
+  std::printf(
+      "[ stats    ] %u passes, %llu MB read, %llu MB written, peak buffers %.1f MiB "
+      "(budget %.1f MiB)\n",
+      b.stats.passes, (unsigned long long)(b.stats.bytes_read >> 20),
+      (unsigned long long)(b.stats.bytes_written >> 20), double(b.stats.peak_buffer_bytes) / kMiB,
+      double(need) / kMiB);
   // Temporary files are gone.
   EXPECT_TRUE(fs::is_empty(dir / "tmp"));
 }
@@ -367,12 +368,13 @@ TEST(OutOfCoreBsp, ByteIdenticalForAnyBudgetAndThreadCount) {
   const std::vector<Point> got = read_store(out);
   const double eps = 1e-6 * runs[0].tree.nodes[0].box.diagonal();
   check_tree(runs[0].tree, got, bp.block_points, eps);
-  std::printf("[ stats    ] 16 MiB: %u passes, %llu streamed nodes, peak buffers %.1f MiB; "
-              "1 GiB: %u passes; minimum %.1f MiB: %u passes, %llu streamed nodes\n",
-              runs[0].stats.passes, (unsigned long long)runs[0].stats.out_of_core_nodes,
-              double(runs[0].stats.peak_buffer_bytes) / kMiB, runs[1].stats.passes,
-              double(runs[3].stats.peak_buffer_bytes) / kMiB, runs[3].stats.passes,
-              (unsigned long long)runs[3].stats.out_of_core_nodes);
+  std::printf(
+      "[ stats    ] 16 MiB: %u passes, %llu streamed nodes, peak buffers %.1f MiB; "
+      "1 GiB: %u passes; minimum %.1f MiB: %u passes, %llu streamed nodes\n",
+      runs[0].stats.passes, (unsigned long long)runs[0].stats.out_of_core_nodes,
+      double(runs[0].stats.peak_buffer_bytes) / kMiB, runs[1].stats.passes,
+      double(runs[3].stats.peak_buffer_bytes) / kMiB, runs[3].stats.passes,
+      (unsigned long long)runs[3].stats.out_of_core_nodes);
 }
 
 // Peak private memory during a streamed build from a 2 M point store with a 32 MiB budget
@@ -401,10 +403,11 @@ TEST(OutOfCoreBsp, MemoryBoundedByBudget) {
     build_blocks(in, (dir / "out.store").string(), bp, budget, (dir / "tmp").string(), &st);
   });
   const double growth = double(peak > base ? peak - base : 0) / kMiB;
-  std::printf("[ memory   ] %llu points: RssAnon growth %.1f MiB (budget 32 MiB, accounted "
-              "peak %.1f MiB), %.2f s = %.2f M points/s (CPU %.2f s), %u passes\n",
-              (unsigned long long)n, growth, double(st.peak_buffer_bytes) / kMiB, st.seconds,
-              double(n) / st.seconds * 1e-6, st.cpu_seconds, st.passes);
+  std::printf(
+      "[ memory   ] %llu points: RssAnon growth %.1f MiB (budget 32 MiB, accounted "
+      "peak %.1f MiB), %.2f s = %.2f M points/s (CPU %.2f s), %u passes\n",
+      (unsigned long long)n, growth, double(st.peak_buffer_bytes) / kMiB, st.seconds,
+      double(n) / st.seconds * 1e-6, st.cpu_seconds, st.passes);
   EXPECT_GT(st.out_of_core_nodes, 0u);
   EXPECT_LE(st.peak_buffer_bytes, budget);
   if (!OOC_SANITIZED) {
@@ -457,8 +460,7 @@ TEST(OutOfCoreBsp, AdjacentBlocksMatchBruteForce) {
       for (uint32_t i = 0; i < got.size(); ++i) grid[cell(got[i].p, 0, 0, 0)].push_back(i);
       std::vector<uint32_t> block_of(got.size());
       for (uint32_t bl = 0; bl < t.block_count(); ++bl)
-        for (uint64_t i = t.block_node(bl).begin; i < t.block_node(bl).end; ++i)
-          block_of[i] = bl;
+        for (uint64_t i = t.block_node(bl).begin; i < t.block_node(bl).end; ++i) block_of[i] = bl;
       for (uint32_t i = 0; i < got.size(); ++i)
         for (int dx = -1; dx <= 1; ++dx)
           for (int dy = -1; dy <= 1; ++dy)
@@ -468,18 +470,20 @@ TEST(OutOfCoreBsp, AdjacentBlocksMatchBruteForce) {
               for (uint32_t j : it->second) {
                 if (block_of[j] <= block_of[i]) continue;
                 double d2 = 0;
-                for (int k = 0; k < 3; ++k) d2 += (got[i].p[k] - got[j].p[k]) * (got[i].p[k] - got[j].p[k]);
+                for (int k = 0; k < 3; ++k)
+                  d2 += (got[i].p[k] - got[j].p[k]) * (got[i].p[k] - got[j].p[k]);
                 if (d2 <= tol * tol) close.insert({block_of[i], block_of[j]});
               }
             }
       for (const auto& pr : close)
-        EXPECT_TRUE(reported.count(pr)) << "blocks " << pr.first << "," << pr.second
-                                        << " have points within " << tol;
+        EXPECT_TRUE(reported.count(pr))
+            << "blocks " << pr.first << "," << pr.second << " have points within " << tol;
       EXPECT_GT(close.size(), t.block_count() / 2) << "a surface's blocks touch their neighbours";
     }
-    std::printf("[ adjacent ] %u blocks, tol %.4g: %zu pairs reported, %zu with points that "
-                "close\n",
-                t.block_count(), tol, pairs.size(), close.size());
+    std::printf(
+        "[ adjacent ] %u blocks, tol %.4g: %zu pairs reported, %zu with points that "
+        "close\n",
+        t.block_count(), tol, pairs.size(), close.size());
   }
 }
 
@@ -531,8 +535,8 @@ TEST(OutOfCoreBsp, TreeFileRoundTripAndDamage) {
     }
   }
   EXPECT_EQ(rejected, flips);
-  for (size_t len : {size_t(0), size_t(7), size_t(12), size_t(79), good.size() / 2,
-                     good.size() - 9, good.size() - 1}) {
+  for (size_t len : {size_t(0), size_t(7), size_t(12), size_t(79), good.size() / 2, good.size() - 9,
+                     good.size() - 1}) {
     write_bytes(good.substr(0, len));
     EXPECT_THROW(read_block_tree(bad), FormatError) << "length " << len;
   }
@@ -677,17 +681,17 @@ TEST(OutOfCoreBsp, DISABLED_Throughput10M) {
     BuildStats st;
     const std::string out = (dir / ("out" + std::to_string(budget >> 20) + ".store")).string();
     const uint64_t base = read_memory_use().rss_anon;
-    const uint64_t peak = peak_anon_during(
-        [&] { build_blocks(in, out, bp, budget, (dir / "tmp").string(), &st); });
-    std::printf("[ bench    ] %llu points, budget %llu MiB: %.2f s = %.2f M points/s (CPU %.2f s), "
-                "%u passes, "
-                "%.0f MB read, %.0f MB written, %llu streamed nodes, peak RssAnon +%.0f MiB, "
-                "accounted %.0f MiB\n",
-                (unsigned long long)n, (unsigned long long)(budget >> 20), st.seconds,
-                double(n) / st.seconds * 1e-6, st.cpu_seconds, st.passes,
-                double(st.bytes_read) * 1e-6,
-                double(st.bytes_written) * 1e-6, (unsigned long long)st.out_of_core_nodes,
-                double(peak - base) / kMiB, double(st.peak_buffer_bytes) / kMiB);
+    const uint64_t peak =
+        peak_anon_during([&] { build_blocks(in, out, bp, budget, (dir / "tmp").string(), &st); });
+    std::printf(
+        "[ bench    ] %llu points, budget %llu MiB: %.2f s = %.2f M points/s (CPU %.2f s), "
+        "%u passes, "
+        "%.0f MB read, %.0f MB written, %llu streamed nodes, peak RssAnon +%.0f MiB, "
+        "accounted %.0f MiB\n",
+        (unsigned long long)n, (unsigned long long)(budget >> 20), st.seconds,
+        double(n) / st.seconds * 1e-6, st.cpu_seconds, st.passes, double(st.bytes_read) * 1e-6,
+        double(st.bytes_written) * 1e-6, (unsigned long long)st.out_of_core_nodes,
+        double(peak - base) / kMiB, double(st.peak_buffer_bytes) / kMiB);
     fs::remove_all(out);
   }
   fs::remove_all(dir);

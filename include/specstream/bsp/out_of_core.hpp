@@ -34,8 +34,8 @@ struct BuildStats {
   // divided by the point count, rounded up. An in-core build reads the input once (1) plus
   // the output read-back that computes the final boxes (1).
   uint32_t passes = 0;
-  uint64_t bytes_read = 0;     // input store (compressed) + temporary files + output read-back
-  uint64_t bytes_written = 0;  // temporary files + output store files
+  uint64_t bytes_read = 0;         // input store (compressed) + temporary files + output read-back
+  uint64_t bytes_written = 0;      // temporary files + output store files
   uint64_t peak_buffer_bytes = 0;  // peak of the buffers accounted against memory_bytes
   uint64_t blocks = 0;
   uint64_t out_of_core_nodes = 0;  // nodes split by streaming passes
