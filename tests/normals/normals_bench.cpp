@@ -1,6 +1,8 @@
 // Normal estimation throughput and peak memory on a large generated scan:
 //   bench_normals [points=5000000] [shape=bumpy-torus] [k=16]
 // Prints the stage times, points per second and the peak resident memory of the process.
+#include <time.h>
+
 #include <chrono>
 #include <cstdio>
 #include <cstdlib>
@@ -21,11 +23,21 @@ int main(int argc, char** argv) {
   if (argc > 3) p.k = static_cast<uint32_t>(std::atoi(argv[3]));
   auto pts = synth::generate(g);
   const uint64_t before = read_memory_use().rss;
+  // CPU time too: on a shared machine the wall clock says little.
+  auto cpu = [] {
+    timespec ts;
+    clock_gettime(CLOCK_PROCESS_CPUTIME_ID, &ts);
+    return ts.tv_sec + ts.tv_nsec * 1e-9;
+  };
+  const double c0 = cpu();
   const auto t0 = std::chrono::steady_clock::now();
   normals::NormalStats s;
   normals::estimate_normals(pts, p, s);
   const double secs = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  const double cpu_secs = cpu() - c0;
   const MemoryUse m = read_memory_use();
+  std::printf("CPU time %.2f s (%.2f M points per CPU second)\n", cpu_secs,
+              g.points / cpu_secs / 1e6);
   std::printf("%llu points (%s), k=%u: %.2f s total (index %.2f, kNN+PCA %.2f, orient %.2f), "
               "%.2f M points/s\n",
               static_cast<unsigned long long>(g.points), std::string(synth::shape_name(g.shape)).c_str(),
