@@ -48,13 +48,20 @@ namespace {
 
 constexpr uint64_t kMiB = 1ull << 20;
 
-fs::path scratch(const std::string& name) {
-  const fs::path p =
-      fs::temp_directory_path() / ("specstream_ooc_" + name + "_" + std::to_string(::getpid()));
-  fs::remove_all(p);
-  fs::create_directories(p);
-  return p;
-}
+// A scratch directory under the system temp dir, removed with its contents at scope exit.
+struct Scratch {
+  fs::path path;
+  explicit Scratch(const std::string& name)
+      : path(fs::temp_directory_path() /
+             ("specstream_ooc_" + name + "_" + std::to_string(::getpid()))) {
+    fs::remove_all(path);
+    fs::create_directories(path);
+  }
+  ~Scratch() {
+    std::error_code ec;
+    fs::remove_all(path, ec);
+  }
+};
 
 // Positions on a 2^-12 grid: the store's float offsets from any chunk origin (itself on the
 // 2^-13 grid) are then exact, so positions survive both stores bit for bit (and the grid makes
@@ -219,7 +226,8 @@ uint64_t peak_anon_during(Fn&& fn) {
 // Every point exactly once and all tree invariants, with the budget at its minimum so every
 // node above the blocks is split by streaming passes.
 TEST(OutOfCoreBsp, StreamedBuildKeepsEveryPointAndInvariants) {
-  const fs::path dir = scratch("invariants");
+  const Scratch scratch("invariants");
+  const fs::path& dir = scratch.path;
   const std::vector<Point> pts = quantized_cloud(synth::Shape::kBumpyTorus, 120000, 7, true);
   const uint32_t attrs = kAttrNormal | kAttrColor | kAttrIntensity;
   const std::string input = (dir / "in.store").string();
@@ -260,7 +268,8 @@ TEST(OutOfCoreBsp, StreamedBuildKeepsEveryPointAndInvariants) {
 // exactly the ceil(n/2) smallest (coordinate, input index) keys — checked against a
 // brute-force sort of the input for the root.
 TEST(OutOfCoreBsp, RootSplitIsTheExactMedianWithIndexTieBreak) {
-  const fs::path dir = scratch("median");
+  const Scratch scratch("median");
+  const fs::path& dir = scratch.path;
   // Heavy ties: coordinates on a coarse grid.
   std::vector<Point> pts = quantized_cloud(synth::Shape::kPlane, 40001, 3);
   for (Point& q : pts)
@@ -294,7 +303,8 @@ TEST(OutOfCoreBsp, RootSplitIsTheExactMedianWithIndexTieBreak) {
 // Duplicates beyond what the selection may hold: the median's bin is refined by coordinate
 // histograms and then by index histograms, and the result is still the same as in core.
 TEST(OutOfCoreBsp, CoincidentPointsForceRefinementAndStayDeterministic) {
-  const fs::path dir = scratch("dups");
+  const Scratch scratch("dups");
+  const fs::path& dir = scratch.path;
   std::vector<Point> pts = quantized_cloud(synth::Shape::kSphere, 30000, 11);
   // Half the points on one spot near the middle of the longest axis.
   for (size_t i = 0; i < pts.size(); i += 2) {
@@ -330,7 +340,8 @@ TEST(OutOfCoreBsp, CoincidentPointsForceRefinementAndStayDeterministic) {
 // Byte-identical output store and tree file for 16 MiB and 1 GiB and for 1 and 2 threads,
 // on unquantized positions (the general case).
 TEST(OutOfCoreBsp, ByteIdenticalForAnyBudgetAndThreadCount) {
-  const fs::path dir = scratch("determinism");
+  const Scratch scratch("determinism");
+  const fs::path& dir = scratch.path;
   synth::GenerateParams g;
   g.shape = synth::Shape::kTerrain;
   g.points = 300000;
@@ -380,7 +391,8 @@ TEST(OutOfCoreBsp, ByteIdenticalForAnyBudgetAndThreadCount) {
 // Peak private memory during a streamed build from a 2 M point store with a 32 MiB budget
 // stays within the budget plus a small slack (it would need ~110 MiB in core).
 TEST(OutOfCoreBsp, MemoryBoundedByBudget) {
-  const fs::path dir = scratch("memory");
+  const Scratch scratch("memory");
+  const fs::path& dir = scratch.path;
   const std::string input = (dir / "in.store").string();
   const uint64_t n = OOC_SANITIZED ? 400000 : 2000000;
   {
@@ -418,7 +430,8 @@ TEST(OutOfCoreBsp, MemoryBoundedByBudget) {
 // Blocks whose point sets come within `tol` are reported adjacent (checked against a grid
 // search over all points), and the report is exactly the box test (checked over all pairs).
 TEST(OutOfCoreBsp, AdjacentBlocksMatchBruteForce) {
-  const fs::path dir = scratch("adjacent");
+  const Scratch scratch("adjacent");
+  const fs::path& dir = scratch.path;
   const std::vector<Point> pts = quantized_cloud(synth::Shape::kTorus, 24000, 21);
   const std::string input = (dir / "in.store").string();
   write_store(input, pts, kAttrNormal, 8192);
@@ -490,7 +503,8 @@ TEST(OutOfCoreBsp, AdjacentBlocksMatchBruteForce) {
 // The tree file: round trip, and every damage is a FormatError (bit flips, truncation, a
 // structurally wrong tree with a repaired checksum).
 TEST(OutOfCoreBsp, TreeFileRoundTripAndDamage) {
-  const fs::path dir = scratch("treefile");
+  const Scratch scratch("treefile");
+  const fs::path& dir = scratch.path;
   const std::vector<Point> pts = quantized_cloud(synth::Shape::kSphere, 20000, 2);
   const std::string input = (dir / "in.store").string();
   write_store(input, pts, kAttrNormal, 4096);
@@ -575,7 +589,8 @@ TEST(OutOfCoreBsp, TreeFileRoundTripAndDamage) {
 
 // Degenerate inputs: an empty store, a single point, all points identical, block_points 1.
 TEST(OutOfCoreBsp, DegenerateInputs) {
-  const fs::path dir = scratch("degenerate");
+  const Scratch scratch("degenerate");
+  const fs::path& dir = scratch.path;
   BlockParams bp;
   bp.block_points = 4;
   bp.chunk_points = 16;
@@ -627,7 +642,8 @@ TEST(OutOfCoreBsp, DegenerateInputs) {
 // Refusals and clean-up: a budget below the minimum, an existing output, and a disk error in
 // the middle of a streamed pass leave no output and no temporary files.
 TEST(OutOfCoreBsp, ErrorsLeaveNothingBehind) {
-  const fs::path dir = scratch("errors");
+  const Scratch scratch("errors");
+  const fs::path& dir = scratch.path;
   const std::vector<Point> pts = quantized_cloud(synth::Shape::kSphere, 50000, 8);
   const std::string input = (dir / "in.store").string();
   write_store(input, pts, kAttrNormal, 4096);
@@ -662,7 +678,8 @@ TEST(OutOfCoreBsp, ErrorsLeaveNothingBehind) {
 
 // 10 M points, disabled by default: run with --gtest_also_run_disabled_tests.
 TEST(OutOfCoreBsp, DISABLED_Throughput10M) {
-  const fs::path dir = scratch("bench");
+  const Scratch scratch("bench");
+  const fs::path& dir = scratch.path;
   const std::string input = (dir / "in.store").string();
   const uint64_t n = 10000000;
   {
@@ -694,5 +711,4 @@ TEST(OutOfCoreBsp, DISABLED_Throughput10M) {
         double(peak - base) / kMiB, double(st.peak_buffer_bytes) / kMiB);
     fs::remove_all(out);
   }
-  fs::remove_all(dir);
 }
