@@ -19,6 +19,9 @@ double seconds_since(Clock::time_point t0) {
 
 inline Eigen::Vector3d pos(const Point& p) { return {p.p[0], p.p[1], p.p[2]}; }
 
+// How far beyond its own normal cone a patch still claims samples (radians).
+constexpr double kClaimMargin = 10 * M_PI / 180;
+
 template <class Body>
 void for_each_patch(size_t count, Body&& body) {
   tbb::parallel_for(tbb::blocked_range<size_t>(0, count, 1),
@@ -31,7 +34,7 @@ void for_each_patch(size_t count, Body&& body) {
 }  // namespace
 
 struct ModelResampler::Scratch {
-  std::vector<Eigen::Vector3d> uvh;
+  std::vector<Eigen::Vector3d> uvh, normals;
   PointBuckets buckets;
   std::vector<NeighbourRate> neighbours;
   std::vector<Site> sites;
@@ -74,18 +77,38 @@ ModelResampler::ModelResampler(const pipeline::SpectralModel& model, std::span<c
     g.weight = p.weight;
     g.spacing = p.spacing;
     profiles_[id] = profile_spectrum(p.spectrum);
-    // Surface measure: the plane spacing scaled by the mean area factor over the interior.
-    double a = 0;
-    const auto& ids = layout.patches[id].points;
-    for (uint32_t i : ids) {
-      const Eigen::Vector3d l = p.frame.to_local(pos(points[i]));
-      double hu = 0, hv = 0;
-      g.height.sample(l.x(), l.y(), &hu, &hv);
-      a += std::sqrt(1 + hu * hu + hv * hv);
-    }
-    a = ids.empty() ? 1.0 : a / ids.size();
-    surface_spacing_[id] = p.spacing * std::sqrt(a);
-    surface_area_[id] = double(ids.size()) * surface_spacing_[id] * surface_spacing_[id];
+  });
+
+  // The surface area each patch owns: its claim (the same test placement uses) integrated over
+  // a lattice of one point spacing. Claims depend on the surfaces and weights only, never on
+  // the rates, so this is measured once; spacing = sqrt(area / points) then makes a factor-F
+  // run give F times the points, and the count estimate of the bound search nearly exact.
+  std::vector<PatchRate> unit(np);
+  for (auto& r : unit) r.interval = 1;
+  tbb::enumerable_thread_specific<Scratch> scratch;
+  for_each_patch(np, [&](uint32_t id) {
+    Scratch& s = scratch.local();
+    const PatchSampling ctx = sampling(id, unit, nullptr, s);
+    const blend::PatchSurface& g = geometry_[id];
+    const size_t n = layout.patches[id].points.size();
+    const double h = std::max(g.spacing, 1e-300);
+    const int nu = std::clamp(static_cast<int>(std::ceil(g.extended.width() / h)), 1, 8192);
+    const int nv = std::clamp(static_cast<int>(std::ceil(g.extended.height() / h)), 1, 8192);
+    const double hu = g.extended.width() / nu, hv = g.extended.height() / nv;
+    double area = 0;
+    for (int j = 0; j < nv; ++j)
+      for (int i = 0; i < nu; ++i) {
+        const double u = g.extended.u0 + (i + 0.5) * hu, v = g.extended.v0 + (j + 0.5) * hv;
+        const SiteCover c = evaluate_cover(ctx, u, v, {});
+        if (c.claimed && site_supported(ctx, c)) area += c.area_factor;
+      }
+    area *= hu * hv;
+    // A patch that owns (almost) nothing keeps its own spacing, so neighbours blending its
+    // rate see a sane number.
+    const double fallback = g.spacing * g.spacing * double(n);
+    if (!(area > 0.05 * fallback)) area = fallback;
+    surface_area_[id] = area;
+    surface_spacing_[id] = std::sqrt(area / std::max<size_t>(1, n));
   });
 }
 
@@ -112,9 +135,13 @@ PatchSampling ModelResampler::sampling(uint32_t id, const std::vector<PatchRate>
   }
   const blend::PatchSurface& g = geometry_[id];
   s.uvh.clear();
-  for (uint64_t k = seen_offsets_[id]; k < seen_offsets_[id + 1]; ++k)
-    s.uvh.push_back(g.frame.to_local(pos(points_[seen_ids_[k]])));
-  s.buckets.build(s.uvh, g.extended, g.spacing);
+  s.normals.clear();
+  for (uint64_t k = seen_offsets_[id]; k < seen_offsets_[id + 1]; ++k) {
+    const Point& p = points_[seen_ids_[k]];
+    s.uvh.push_back(g.frame.to_local(pos(p)));
+    s.normals.push_back(g.frame.direction_to_local(Eigen::Vector3d(p.n[0], p.n[1], p.n[2])));
+  }
+  s.buckets.build(s.uvh, s.normals, g.extended, g.spacing);
   PatchSampling ctx;
   ctx.id = id;
   ctx.geometry = &g;
@@ -125,6 +152,8 @@ PatchSampling ModelResampler::sampling(uint32_t id, const std::vector<PatchRate>
   ctx.buckets = &s.buckets;
   ctx.cos_overlap = cos_overlap_;
   ctx.surface_tolerance = 2.5 * g.spacing + 2 * model_.patches()[id].sda_rms;
+  ctx.plane_tolerance = 0.5 * g.spacing + 3 * model_.patches()[id].sda_rms;
+  ctx.cos_claim = std::cos(std::min(lp.cone.half_angle + kClaimMargin, M_PI));
   return ctx;
 }
 

@@ -204,7 +204,8 @@ int PointBuckets::cell_of(double x, double x0, int n) const {
   return c >= n - 1 ? n - 1 : static_cast<int>(c);
 }
 
-void PointBuckets::build(std::span<const Eigen::Vector3d> uvh, const sda::Rect2& box,
+void PointBuckets::build(std::span<const Eigen::Vector3d> uvh,
+                         std::span<const Eigen::Vector3d> normals, const sda::Rect2& box,
                          double cell) {
   cell_ = std::max(cell, 1e-300);
   u0_ = box.u0;
@@ -219,15 +220,18 @@ void PointBuckets::build(std::span<const Eigen::Vector3d> uvh, const sda::Rect2&
   for (size_t c = 0; c + 1 < offsets_.size(); ++c) offsets_[c + 1] += offsets_[c];
   ids_.resize(uvh.size());
   uvh_.resize(uvh.size());
+  normals_.resize(normals.size() == uvh.size() ? uvh.size() : 0);
   std::vector<uint32_t> fill(offsets_.begin(), offsets_.end() - 1);
   for (size_t k = 0; k < uvh.size(); ++k) {
     const size_t c = size_t(cell_of(uvh[k].y(), v0_, nv_)) * nu_ + cell_of(uvh[k].x(), u0_, nu_);
     uvh_[fill[c]] = Eigen::Vector3f(float(uvh[k].x() - u0_), float(uvh[k].y() - v0_), float(uvh[k].z()));
+    if (!normals_.empty()) normals_[fill[c]] = normals[k].cast<float>();
     ids_[fill[c]++] = uint32_t(k);
   }
 }
 
-bool PointBuckets::near_data(double u, double v, double h, double radius) const {
+bool PointBuckets::near_data(double u, double v, double h, double radius,
+                             double plane_tolerance) const {
   if (nu_ == 0) return false;
   // Outside the box by more than a cell: no.
   if (u < u0_ - cell_ || v < v0_ - cell_ || u > u0_ + (nu_ + 1) * cell_ ||
@@ -235,17 +239,26 @@ bool PointBuckets::near_data(double u, double v, double h, double radius) const 
     return false;
   const int ci = static_cast<int>(std::floor((u - u0_) / cell_));
   const int cj = static_cast<int>(std::floor((v - v0_) / cell_));
-  const double qu = u - u0_, qv = v - v0_, r2 = radius * radius;
+  const double qu = u - u0_, qv = v - v0_;
+  double best = radius * radius;
+  int64_t best_k = -1;
   const int reach = std::max(1, static_cast<int>(std::ceil(radius / cell_)));
   for (int j = std::max(0, cj - reach); j <= std::min(nv_ - 1, cj + reach); ++j)
     for (int i = std::max(0, ci - reach); i <= std::min(nu_ - 1, ci + reach); ++i) {
       const size_t c = size_t(j) * nu_ + i;
       for (uint32_t k = offsets_[c]; k < offsets_[c + 1]; ++k) {
         const double du = uvh_[k].x() - qu, dv = uvh_[k].y() - qv, dh = uvh_[k].z() - h;
-        if (du * du + dv * dv + dh * dh <= r2) return true;
+        const double d = du * du + dv * dv + dh * dh;
+        if (d < best || (d == best && best_k >= 0 && ids_[k] < ids_[best_k])) best = d, best_k = k;
       }
     }
-  return false;
+  if (best_k < 0) return false;
+  if (normals_.empty()) return true;
+  // The nearest point's tangent plane must pass near the site.
+  const Eigen::Vector3f& p = uvh_[best_k];
+  const Eigen::Vector3f& n = normals_[best_k];
+  return std::abs((p.x() - qu) * n.x() + (p.y() - qv) * n.y() + (p.z() - h) * n.z()) <=
+         plane_tolerance;
 }
 
 uint32_t PointBuckets::nearest(double u, double v, double h, double h_tolerance) const {
@@ -296,11 +309,15 @@ SiteCover evaluate_cover(const PatchSampling& ctx, double u, double v,
   c.area_factor = std::sqrt(1 + hu * hu + hv * hv);
   // A patch is valid where its surface is within its (widened) normal cone, as its overlap
   // points are: beyond, its height field is an extrapolation steeper than any of its samples.
-  const bool home_valid = c.normal.dot(g.frame.axis_n) >= ctx.cos_overlap;
+  // It claims only where it is within its own cone (plus a margin): a fold its points do not
+  // reach belongs to the patch whose points are there.
+  const double cos_axis = c.normal.dot(g.frame.axis_n);
+  const bool home_valid = cos_axis >= ctx.cos_overlap;
   c.home_weight = home_valid && g.extended.contains(u, v) ? std::max(0.0, g.weight.sample(u, v))
                                                           : 0.0;
   double wsum = c.home_weight, dsum = c.home_weight * ctx.density;
-  bool claimed = c.home_weight >= ctx.min_claim_weight && c.home_weight > 0;
+  bool claimed = c.home_weight >= ctx.min_claim_weight && c.home_weight > 0 &&
+                 cos_axis >= ctx.cos_claim;
   for (size_t k = 0; k < ctx.neighbours.size(); ++k) {
     const NeighbourRate& nb = ctx.neighbours[k];
     const blend::PatchSurface& o = *nb.geometry;
@@ -330,15 +347,13 @@ double blended_density_at(const PatchSampling& ctx, const Eigen::Vector3d& world
   return evaluate_cover(ctx, l.x(), l.y(), {}).density;
 }
 
-namespace {
-
-// Whether input data supports the home surface at a site: a seen point within the surface
-// tolerance of it (in 3-D, so a steep or folded part that the height field only extrapolates
-// over is not supported by the points of another sheet at the same parameters).
-bool near_data(const PatchSampling& ctx, const SiteCover& c, double u, double v) {
+bool site_supported(const PatchSampling& ctx, const SiteCover& c) {
+  if (!ctx.buckets) return true;
   const Eigen::Vector3d l = ctx.geometry->frame.to_local(c.position);
-  return ctx.buckets->near_data(u, v, l.z(), ctx.surface_tolerance);
+  return ctx.buckets->near_data(l.x(), l.y(), l.z(), ctx.surface_tolerance, ctx.plane_tolerance);
 }
+
+namespace {
 
 // Shared walk of place_samples and count_samples: calls keep(u, v) for every kept site.
 template <class Keep>
@@ -372,7 +387,7 @@ void walk_sites(const PatchSampling& ctx, const SamplePattern& pattern, Keep&& k
         if (!ext.contains(u, v)) continue;
         const SiteCover c = evaluate_cover(ctx, u, v, {});
         if (!c.claimed) continue;
-        if (ctx.buckets && !near_data(ctx, c, u, v)) continue;
+        if (!site_supported(ctx, c)) continue;
         keep(u, v);
       }
     }

@@ -108,11 +108,13 @@ class SamplePattern {
 // (for colour and intensity).
 class PointBuckets {
  public:
-  // `uvh` of the points in the patch frame (ids are positions in `uvh`), `box` the region,
-  // `cell` ~ the point spacing.
-  void build(std::span<const Eigen::Vector3d> uvh, const sda::Rect2& box, double cell);
-  // A point within `radius` (3-D distance in the frame) of (u, v, h).
-  bool near_data(double u, double v, double h, double radius) const;
+  // `uvh` of the points in the patch frame (ids are positions in `uvh`), their unit normals in
+  // the frame (or none), `box` the region, `cell` ~ the point spacing.
+  void build(std::span<const Eigen::Vector3d> uvh, std::span<const Eigen::Vector3d> normals,
+             const sda::Rect2& box, double cell);
+  // The nearest point to (u, v, h) (3-D, in the frame) is within `radius`, and its tangent plane
+  // passes within `plane_tolerance` of (u, v, h) (the plane test only when normals were given).
+  bool near_data(double u, double v, double h, double radius, double plane_tolerance) const;
   // Position in `uvh` of the nearest point in (u, v) (searched over growing rings) among those
   // within h_tolerance in height when any is (else the nearest of all), or UINT32_MAX.
   uint32_t nearest(double u, double v, double h, double h_tolerance) const;
@@ -123,7 +125,8 @@ class PointBuckets {
   double u0_ = 0, v0_ = 0, cell_ = 1;
   int nu_ = 0, nv_ = 0;
   std::vector<uint32_t> offsets_, ids_;
-  std::vector<Eigen::Vector3f> uvh_;  // bucket order, relative to (u0, v0)
+  std::vector<Eigen::Vector3f> uvh_;      // bucket order, relative to (u0, v0)
+  std::vector<Eigen::Vector3f> normals_;  // bucket order (empty: no plane test)
 };
 
 // ---- Placement and evaluation -----------------------------------------------------------------
@@ -150,10 +153,16 @@ struct PatchSampling {
   // the surface that project onto the same parameters are not "covering"). Also the radius of
   // the near-data test: a site needs an input point this close.
   double surface_tolerance = 0;
+  // The near-data point's tangent plane must pass this close to the site (model units): a site
+  // on an extrapolated part of the height field lies off every input point's plane.
+  double plane_tolerance = std::numeric_limits<double>::infinity();
   // The home claims a site only where its blending weight is at least this: farther than about
   // an overlap width from its own points its surface is an extrapolation, and some other patch
   // owns the data there.
   double min_claim_weight = 0.15;
+  // ... and where its surface normal is at least this close to its axis (its own normal cone
+  // plus a margin).
+  double cos_claim = -1;
 };
 
 // What a site knows about the patches covering it.
@@ -169,6 +178,12 @@ struct SiteCover {
 // indices into ctx.neighbours of the neighbours covering the site.
 SiteCover evaluate_cover(const PatchSampling& ctx, double u, double v,
                          std::span<uint8_t> covering);
+
+// Whether input data supports the home surface at a site: an input point the patch sees lies
+// within ctx.surface_tolerance of it in 3-D, with its tangent plane within ctx.plane_tolerance (so neither the scan's edge nor a hole is filled, and
+// a steep or folded part that the height field only extrapolates over is not supported by the
+// points of another sheet at the same parameters). True without buckets.
+bool site_supported(const PatchSampling& ctx, const SiteCover& cover);
 
 // Blended sampling rate at a world point whose home is ctx.id (for coverage measurements).
 double blended_density_at(const PatchSampling& ctx, const Eigen::Vector3d& world);

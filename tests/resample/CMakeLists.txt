@@ -1,0 +1,2 @@
+specstream_add_test(test_resample SOURCES resample_test.cpp
+  LINK specstream_resample_model specstream_resample specstream_synth)
