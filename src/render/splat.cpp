@@ -1,5 +1,6 @@
 // Local point spacing (hashed uniform grid, k nearest neighbours) and the splat renderer.
 #include <tbb/blocked_range.h>
+#include <Eigen/Eigenvalues>
 #include <tbb/parallel_for.h>
 #include <tbb/parallel_sort.h>
 
@@ -32,6 +33,11 @@ class CellGrid {
     tbb::parallel_sort(entries_.begin(), entries_.end(), [](const Entry& a, const Entry& b) {
       return a.key != b.key ? a.key < b.key : a.index < b.index;
     });
+    // Positions copied in cell order: a query then reads contiguous memory instead of one
+    // cache miss per candidate (input order is often random, e.g. generated scans).
+    pos_.resize(entries_.size());
+    for (size_t e = 0; e < entries_.size(); ++e)
+      for (int k = 0; k < 3; ++k) pos_[e][k] = points[entries_[e].index].p[k];
     size_t cells = 0;
     for (size_t i = 0; i < entries_.size(); ++i)
       if (i == 0 || entries_[i].key != entries_[i - 1].key) ++cells;
@@ -65,13 +71,19 @@ class CellGrid {
     return pack(c);
   }
 
-  // Calls f(index) for every point in the cell (empty if none).
+  // Points in cell order: entry e is input point index(e) at position pos(e).
+  size_t size() const { return entries_.size(); }
+  uint32_t index(size_t e) const { return entries_[e].index; }
+  const std::array<double, 3>& pos(size_t e) const { return pos_[e]; }
+
+  // Calls f(index, position) for every point in the cell (none if the cell is empty).
   template <class F>
   void for_cell(uint64_t key, F&& f) const {
     size_t s = hash(key) & mask_;
     while (slots_[s].end != 0) {
       if (slots_[s].key == key) {
-        for (uint32_t e = slots_[s].begin; e < slots_[s].end; ++e) f(entries_[e].index);
+        for (uint32_t e = slots_[s].begin; e < slots_[s].end; ++e)
+          f(entries_[e].index, pos_[e]);
         return;
       }
       s = (s + 1) & mask_;
@@ -87,43 +99,48 @@ class CellGrid {
     uint64_t key = 0;
     uint32_t begin = 0, end = 0;  // end == 0: empty slot
   };
-  static uint64_t hash(uint64_t k) {
-    k ^= k >> 31;
-    k *= 0x7fb5d329728ea185ULL;
-    k ^= k >> 27;
+  static uint64_t hash(uint64_t k) {  // full 64-bit finaliser: cell keys are very regular
+    k ^= k >> 33;
+    k *= 0xff51afd7ed558ccdULL;
+    k ^= k >> 33;
+    k *= 0xc4ceb9fe1a85ec53ULL;
+    k ^= k >> 33;
     return k;
   }
 
   std::span<const Point> points_;
   double cell_ = 1, lo_[3] = {0, 0, 0};
   std::vector<Entry> entries_;
+  std::vector<std::array<double, 3>> pos_;
   std::vector<Slot> slots_;
   size_t mask_ = 0, cells_ = 0;
 };
 
 }  // namespace
 
-std::vector<float> local_spacing(std::span<const Point> points, int k, double* global) {
+LocalGeometry local_geometry(std::span<const Point> points, int k, bool normals) {
   k = std::clamp(k, 1, 32);
-  std::vector<float> spacing(points.size(), 0.0f);
+  LocalGeometry out;
+  out.spacing.assign(points.size(), 0.0f);
+  if (normals) out.normals.assign(points.size(), {0.0f, 0.0f, 0.0f});
   Box3 box;
   size_t finite = 0;
   for (const Point& q : points)
     if (finite_position(q)) box.add(q.p), ++finite;
   if (finite < 2) {
     const double s = finite == 0 ? 1.0 : std::max(box.diagonal(), 1e-9);
-    std::fill(spacing.begin(), spacing.end(), float(s));
-    if (global) *global = s;
-    return spacing;
+    std::fill(out.spacing.begin(), out.spacing.end(), float(s));
+    out.global = s;
+    return out;
   }
   const double diag = std::max(box.diagonal(), 1e-12);
+  const double span = std::max({box.extent(0), box.extent(1), box.extent(2)});
   // Global spacing from the occupied area: a surface crosses about 1.5 A / c^2 cells of size c
   // (the mean of |nx| + |ny| + |nz| over directions). Start coarse-ish and grow the cell while
   // most cells hold a single point (then occupancy no longer measures area).
   double c0 = 2 * diag / std::sqrt(double(finite));
   double s0 = c0;
   for (int attempt = 0; attempt < 6; ++attempt) {
-    const double span = std::max({box.extent(0), box.extent(1), box.extent(2)});
     c0 = std::max(c0, span / double(kCellMax));
     CellGrid coarse(points, box, c0);
     const double area = double(coarse.cells()) * c0 * c0 / 1.5;
@@ -131,19 +148,22 @@ std::vector<float> local_spacing(std::span<const Point> points, int k, double* g
     if (coarse.cells() * 2 < finite) break;
     c0 *= 2;
   }
-  const double cell = std::max(2 * s0 * std::sqrt(double(k) / M_PI) * 1.25,
-                               std::max({box.extent(0), box.extent(1), box.extent(2)}) /
-                                   double(kCellMax));
+  // Cells a little larger than r_k ~ sqrt(k / pi) spacings, so the k nearest neighbours of a
+  // point are nearly always within the 3x3x3 block around it (which reaches at least one cell
+  // in every direction), yet the block holds few candidates (~50 for k = 8).
+  const double cell =
+      std::max(1.5 * s0 * std::sqrt(double(k) / M_PI), span / double(kCellMax));
   CellGrid grid(points, box, cell);
   const double to_spacing = std::sqrt(M_PI / double(k));
-  tbb::parallel_for(tbb::blocked_range<size_t>(0, points.size(), 4096), [&](const auto& r) {
+  for (size_t i = 0; i < points.size(); ++i)
+    if (!finite_position(points[i])) out.spacing[i] = std::numeric_limits<float>::quiet_NaN();
+  // Queries in cell order, so consecutive queries search the same cells (cache-friendly).
+  tbb::parallel_for(tbb::blocked_range<size_t>(0, grid.size(), 4096), [&](const auto& r) {
     double best[32];
-    for (size_t i = r.begin(); i != r.end(); ++i) {
+    uint32_t best_id[32];
+    for (size_t e = r.begin(); e != r.end(); ++e) {
+      const uint32_t i = grid.index(e);
       const Point& q = points[i];
-      if (!finite_position(q)) {
-        spacing[i] = std::numeric_limits<float>::quiet_NaN();
-        continue;
-      }
       int found = 0;
       int64_t c[3];
       grid.cell_of(q.p, c);
@@ -154,33 +174,61 @@ std::vector<float> local_spacing(std::span<const Point> points, int k, double* g
             if (n[0] < 0 || n[1] < 0 || n[2] < 0 || n[0] > kCellMax || n[1] > kCellMax ||
                 n[2] > kCellMax)
               continue;
-            grid.for_cell(CellGrid::pack(n), [&](uint32_t j) {
+            grid.for_cell(CellGrid::pack(n), [&](uint32_t j, const std::array<double, 3>& pj) {
               if (j == i) return;
-              const double ex = points[j].p[0] - q.p[0], ey = points[j].p[1] - q.p[1],
-                           ez = points[j].p[2] - q.p[2];
+              const double ex = pj[0] - q.p[0], ey = pj[1] - q.p[1], ez = pj[2] - q.p[2];
               const double d2 = ex * ex + ey * ey + ez * ez;
+              int m;
               if (found < k) {
-                int m = found++;
-                while (m > 0 && best[m - 1] > d2) best[m] = best[m - 1], --m;
-                best[m] = d2;
-              } else if (d2 < best[k - 1]) {
-                int m = k - 1;
-                while (m > 0 && best[m - 1] > d2) best[m] = best[m - 1], --m;
-                best[m] = d2;
+                m = found++;
+              } else if (d2 < best[k - 1] || (d2 == best[k - 1] && j < best_id[k - 1])) {
+                m = k - 1;
+              } else {
+                return;
               }
+              // Insertion keeps (distance, index) order, so ties never depend on visit order.
+              while (m > 0 && (best[m - 1] > d2 || (best[m - 1] == d2 && best_id[m - 1] > j))) {
+                best[m] = best[m - 1], best_id[m] = best_id[m - 1], --m;
+              }
+              best[m] = d2, best_id[m] = j;
             });
           }
       // Duplicate points (distance 0) would claim infinite density; floor at a tiny length.
-      spacing[i] = found < k ? std::numeric_limits<float>::quiet_NaN()
-                             : float(std::max(std::sqrt(best[k - 1]) * to_spacing, 1e-9 * diag));
+      out.spacing[i] = found < k ? std::numeric_limits<float>::quiet_NaN()
+                                 : float(std::max(std::sqrt(best[k - 1]) * to_spacing, 1e-9 * diag));
+      if (normals && found >= 2) {
+        // Plane fit to the point and its neighbours: the normal is the covariance's smallest
+        // eigenvector (positions relative to the point, so large coordinates lose nothing).
+        Eigen::Vector3d mean = Eigen::Vector3d::Zero();
+        Eigen::Vector3d d[33];
+        d[0].setZero();
+        for (int m = 0; m < found; ++m) {
+          const Point& p = points[best_id[m]];
+          d[m + 1] = Eigen::Vector3d(p.p[0] - q.p[0], p.p[1] - q.p[1], p.p[2] - q.p[2]);
+          mean += d[m + 1];
+        }
+        mean /= double(found + 1);
+        Eigen::Matrix3d cov = Eigen::Matrix3d::Zero();
+        for (int m = 0; m <= found; ++m) cov += (d[m] - mean) * (d[m] - mean).transpose();
+        Eigen::SelfAdjointEigenSolver<Eigen::Matrix3d> eig;
+        eig.computeDirect(cov);
+        const Eigen::Vector3d nv = eig.eigenvectors().col(0);
+        if (nv.allFinite()) out.normals[i] = {float(nv[0]), float(nv[1]), float(nv[2])};
+      }
     }
   });
-  double median = quantile(spacing, 0.5);
+  double median = quantile(out.spacing, 0.5);
   if (!(median > 0)) median = s0;
-  for (float& s : spacing)
+  for (float& s : out.spacing)
     if (!std::isfinite(s)) s = float(median);
-  if (global) *global = median;
-  return spacing;
+  out.global = median;
+  return out;
+}
+
+std::vector<float> local_spacing(std::span<const Point> points, int k, double* global) {
+  LocalGeometry g = local_geometry(points, k, false);
+  if (global) *global = g.global;
+  return std::move(g.spacing);
 }
 
 void render_points(std::span<const Point> points, std::span<const Rgb> colors,

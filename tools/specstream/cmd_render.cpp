@@ -17,6 +17,7 @@ namespace {
 
 struct RenderOptions {
   std::string input, output, reference, compare, view = "auto", color = "grey";
+  std::string normals = "estimated";
   int width = 800, height = 600, supersample = 2;
   bool perspective = false, strict = false;
   double splat_size = 1.5;
@@ -28,6 +29,7 @@ struct Panel {
   std::string name;
   LoadedCloud cloud;
   std::vector<float> spacing;
+  std::vector<std::array<float, 3>> fitted;  // plane-fit normals for shading
   std::vector<float> values;  // displacement or log10 density
   std::vector<render::Rgb> colors;
 };
@@ -53,6 +55,11 @@ void run_render(const RenderOptions& o) {
   std::vector<Panel> panels(o.compare.empty() ? 1 : 2);
   panels[0].name = o.input;
   if (!o.compare.empty()) panels[1].name = o.compare;
+  using Clock = std::chrono::steady_clock;
+  auto seconds_since = [](Clock::time_point t) {
+    return std::chrono::duration<double>(Clock::now() - t).count();
+  };
+  auto t0 = Clock::now();
   for (Panel& p : panels) {
     p.cloud = load_points(p.name, o.strict);
     require(!p.cloud.points.empty(), p.name + ": no valid points to render");
@@ -67,10 +74,17 @@ void run_render(const RenderOptions& o) {
                     "; --reference needs the same points in the same order");
   }
 
+  const double t_load = seconds_since(t0);
+  t0 = Clock::now();
+  const bool fit_normals = o.normals == "estimated";
   double lo = 0, hi = 0;
   for (Panel& p : panels) {
     const auto& pts = p.cloud.points;
-    p.spacing = render::local_spacing(pts);
+    if (!fit_normals && !(p.cloud.attributes & kAttrNormal))
+      note("warning: " + p.name + " has no normals; drawn unshaded (use --normals estimated)");
+    render::LocalGeometry geometry = render::local_geometry(pts, 8, fit_normals);
+    p.spacing = std::move(geometry.spacing);
+    p.fitted = std::move(geometry.normals);
     if (mode == "grey") {
     } else if (mode == "normal") {
       require(p.cloud.attributes & kAttrNormal, p.name + ": --color normal needs normals");
@@ -105,11 +119,18 @@ void run_render(const RenderOptions& o) {
       for (size_t i = 0; i < mag.size(); ++i) mag[i] = std::abs(p.values[i]);
       hi = std::max(hi, render::quantile(mag, 0.99));
     } else if (mode == "density") {
-      // Points per unit area from the k-nearest-neighbour spacing: 1 / s^2, log10 for colour.
+      // Points per unit area from the distance to the 24th neighbour (k = 8, used for the
+      // splats, fluctuates by ~35% point to point on random samples; 24 by ~20%), log10 for
+      // the colour map.
+      const std::vector<float> s24 = render::local_spacing(pts, 24);
       p.values.resize(pts.size());
       for (size_t i = 0; i < pts.size(); ++i)
-        p.values[i] = float(-2 * std::log10(std::max(double(p.spacing[i]), 1e-300)));
-      const double q0 = render::quantile(p.values, 0.01), q1 = render::quantile(p.values, 0.99);
+        p.values[i] = float(-2 * std::log10(std::max(double(s24[i]), 1e-300)));
+      // Range: 1st..99th percentile, but at least a factor 2 either side of the median, so a
+      // uniformly sampled surface shows as one colour instead of stretched noise.
+      const double med = render::quantile(p.values, 0.5);
+      const double q0 = std::min(render::quantile(p.values, 0.01), med - std::log10(2.0));
+      const double q1 = std::max(render::quantile(p.values, 0.99), med + std::log10(2.0));
       lo = &p == &panels[0] ? q0 : std::min(lo, q0);
       hi = &p == &panels[0] ? q1 : std::max(hi, q1);
     } else {
@@ -123,6 +144,13 @@ void run_render(const RenderOptions& o) {
   if (mode == "density" && !(hi > lo)) hi = lo + 1;
   if (legend)
     for (Panel& p : panels) p.colors = render::colors_by_value(p.values, lo, hi, diverging);
+  // Colours are final (patch layout and normal colours used the file's normals); shade with
+  // the fitted ones from here on.
+  for (Panel& p : panels)
+    if (fit_normals)
+      for (size_t i = 0; i < p.cloud.points.size(); ++i)
+        for (int k = 0; k < 3; ++k) p.cloud.points[i].n[k] = p.fitted[i][k];
+  const double t_prepare = seconds_since(t0);
 
   // Layout: panels side by side, a legend strip below when the colours encode a value.
   const int legend_h = legend ? 44 : 0;
@@ -143,6 +171,7 @@ void run_render(const RenderOptions& o) {
   uint64_t total = 0;
   for (const Panel& p : panels) total += p.cloud.points.size();
   render::Image out(o.width, o.height, render::kBackground);
+  t0 = Clock::now();
   {
     Progress progress("render", total);
     for (size_t k = 0; k < panels.size(); ++k) {
@@ -153,6 +182,7 @@ void run_render(const RenderOptions& o) {
     }
     progress.finish();
   }
+  const double t_render = seconds_since(t0);
   const render::Rgb ink{40, 40, 40};
   if (panels.size() > 1)
     for (size_t k = 0; k < panels.size(); ++k)
@@ -177,13 +207,15 @@ void run_render(const RenderOptions& o) {
     }
     render::draw_colorbar(out, bx, by, bar_w, 14, diverging, left, middle, right);
   }
+  t0 = Clock::now();
   render::write_png(o.output, out);
-  const double seconds =
-      std::chrono::duration<double>(std::chrono::steady_clock::now() - t_start).count();
-  char line[256];
-  std::snprintf(line, sizeof line, "render: wrote %s (%dx%d, %llu points, colour %s) in %.2f s",
+  const double t_write = seconds_since(t0);
+  char line[384];
+  std::snprintf(line, sizeof line,
+                "render: wrote %s (%dx%d, %llu points, colour %s) in %.2f s (read %.2f s, "
+                "spacing/normals/colours %.2f s, splats %.2f s, png %.2f s)",
                 o.output.c_str(), o.width, o.height, static_cast<unsigned long long>(total),
-                mode.c_str(), seconds);
+                mode.c_str(), seconds_since(t_start), t_load, t_prepare, t_render, t_write);
   if (!range_text.empty()) note(range_text);
   note(line);
 }
@@ -227,6 +259,11 @@ CommandRegistration reg("render", 120, [](CLI::App& app) {
                   "--color patch: normal cone aperture bound, degrees")
       ->capture_default_str()
       ->check(CLI::Range(1.0, 179.0));
+  sub->add_option("--normals", o->normals,
+                  "Normals for shading: estimated (plane fit to 8 neighbours: shows the geometry "
+                  "as it is, noise included) or stored (the file's)")
+      ->capture_default_str()
+      ->check(CLI::IsMember({"estimated", "stored"}));
   sub->add_flag("--strict", o->strict, "Reject points with invalid coordinates or normals");
   sub->footer(
       "Examples:\n"

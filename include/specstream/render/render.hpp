@@ -21,6 +21,7 @@
 #pragma once
 
 #include <Eigen/Core>
+#include <array>
 #include <cstdint>
 #include <span>
 #include <string>
@@ -123,6 +124,15 @@ Camera fit_camera(std::span<const std::span<const Point>> clouds, const ViewSpec
 // deterministic. Also returns the global (median) spacing in *global if given.
 std::vector<float> local_spacing(std::span<const Point> points, int k = 8,
                                  double* global = nullptr);
+// The same pass, optionally with a normal per point from a plane fit to the point and its k
+// neighbours (unoriented; zero where fewer than 2 neighbours were found). Shading with these
+// shows the geometry as it is, noise included, whatever normals the file carries.
+struct LocalGeometry {
+  std::vector<float> spacing;
+  std::vector<std::array<float, 3>> normals;  // empty unless asked for
+  double global = 0;                          // median spacing
+};
+LocalGeometry local_geometry(std::span<const Point> points, int k = 8, bool normals = false);
 
 // ---- colours ---------------------------------------------------------------------------------
 Rgb normal_color(const float n[3]);  // (n + 1) / 2 as RGB: +x red, +y green, +z blue
