@@ -20,6 +20,7 @@ namespace {
 
 constexpr int kCellBits = 21;
 constexpr int64_t kCellMax = (int64_t(1) << kCellBits) - 1;
+constexpr int64_t kMaxShell = 8;  // neighbour search gives up beyond 8 cells
 
 // Points sorted by cell, and an open-addressing table from cell key to its range.
 class CellGrid {
@@ -149,8 +150,8 @@ LocalGeometry local_geometry(std::span<const Point> points, int k, bool normals)
     c0 *= 2;
   }
   // Cells a little larger than r_k ~ sqrt(k / pi) spacings, so the k nearest neighbours of a
-  // point are nearly always within the 3x3x3 block around it (which reaches at least one cell
-  // in every direction), yet the block holds few candidates (~50 for k = 8).
+  // point are nearly always found within the 3x3x3 block around it, yet the block holds few
+  // candidates (~50 for k = 8).
   const double cell =
       std::max(1.5 * s0 * std::sqrt(double(k) / M_PI), span / double(kCellMax));
   CellGrid grid(points, box, cell);
@@ -167,32 +168,40 @@ LocalGeometry local_geometry(std::span<const Point> points, int k, bool normals)
       int found = 0;
       int64_t c[3];
       grid.cell_of(q.p, c);
-      for (int64_t dz = -1; dz <= 1; ++dz)
-        for (int64_t dy = -1; dy <= 1; ++dy)
-          for (int64_t dx = -1; dx <= 1; ++dx) {
-            const int64_t n[3] = {c[0] + dx, c[1] + dy, c[2] + dz};
-            if (n[0] < 0 || n[1] < 0 || n[2] < 0 || n[0] > kCellMax || n[1] > kCellMax ||
-                n[2] > kCellMax)
-              continue;
-            grid.for_cell(CellGrid::pack(n), [&](uint32_t j, const std::array<double, 3>& pj) {
-              if (j == i) return;
-              const double ex = pj[0] - q.p[0], ey = pj[1] - q.p[1], ez = pj[2] - q.p[2];
-              const double d2 = ex * ex + ey * ey + ez * ez;
-              int m;
-              if (found < k) {
-                m = found++;
-              } else if (d2 < best[k - 1] || (d2 == best[k - 1] && j < best_id[k - 1])) {
-                m = k - 1;
-              } else {
-                return;
-              }
-              // Insertion keeps (distance, index) order, so ties never depend on visit order.
-              while (m > 0 && (best[m - 1] > d2 || (best[m - 1] == d2 && best_id[m - 1] > j))) {
-                best[m] = best[m - 1], best_id[m] = best_id[m - 1], --m;
-              }
-              best[m] = d2, best_id[m] = j;
-            });
-          }
+      auto visit = [&](uint32_t j, const std::array<double, 3>& pj) {
+        if (j == i) return;
+        const double ex = pj[0] - q.p[0], ey = pj[1] - q.p[1], ez = pj[2] - q.p[2];
+        const double d2 = ex * ex + ey * ey + ez * ez;
+        int m;
+        if (found < k) {
+          m = found++;
+        } else if (d2 < best[k - 1] || (d2 == best[k - 1] && j < best_id[k - 1])) {
+          m = k - 1;
+        } else {
+          return;
+        }
+        // Insertion keeps (distance, index) order, so ties never depend on visit order.
+        while (m > 0 && (best[m - 1] > d2 || (best[m - 1] == d2 && best_id[m - 1] > j))) {
+          best[m] = best[m - 1], best_id[m] = best_id[m - 1], --m;
+        }
+        best[m] = d2, best_id[m] = j;
+      };
+      // Shells of cells at Chebyshev distance R = 0, 1, 2, ...: every point not yet visited is
+      // at least R cells away, so once the k-th distance is <= R * cell the answer is exact.
+      // Sparse regions (far below the median density) just search further out.
+      for (int64_t R = 0; R <= kMaxShell; ++R) {
+        for (int64_t dz = -R; dz <= R; ++dz)
+          for (int64_t dy = -R; dy <= R; ++dy)
+            for (int64_t dx = -R; dx <= R; ++dx) {
+              if (std::max({std::abs(dx), std::abs(dy), std::abs(dz)}) != R) continue;
+              const int64_t n[3] = {c[0] + dx, c[1] + dy, c[2] + dz};
+              if (n[0] < 0 || n[1] < 0 || n[2] < 0 || n[0] > kCellMax || n[1] > kCellMax ||
+                  n[2] > kCellMax)
+                continue;
+              grid.for_cell(CellGrid::pack(n), visit);
+            }
+        if (found >= k && best[k - 1] <= double(R * R) * cell * cell) break;
+      }
       // Duplicate points (distance 0) would claim infinite density; floor at a tiny length.
       out.spacing[i] = found < k ? std::numeric_limits<float>::quiet_NaN()
                                  : float(std::max(std::sqrt(best[k - 1]) * to_spacing, 1e-9 * diag));

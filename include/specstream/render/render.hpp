@@ -119,9 +119,10 @@ Camera fit_camera(std::span<const std::span<const Point>> clouds, const ViewSpec
 
 // ---- local spacing and density ---------------------------------------------------------------
 // Per-point spacing sqrt(1 / density), with the density k / (pi r_k^2) from the distance r_k
-// to the k-th nearest neighbour (a hashed uniform grid, cells ~2 global spacings, searched in
-// 3x3x3 cells; where fewer than k neighbours are found the global spacing is used). Parallel,
-// deterministic. Also returns the global (median) spacing in *global if given.
+// to the k-th nearest neighbour: exact search in a hashed uniform grid (cells ~1.5 r_k of the
+// typical density, searched in growing shells of cells; a point with fewer than k neighbours
+// within 8 cells gets the median spacing). Parallel, deterministic. Also returns the median
+// spacing in *global if given.
 std::vector<float> local_spacing(std::span<const Point> points, int k = 8,
                                  double* global = nullptr);
 // The same pass, optionally with a normal per point from a plane fit to the point and its k
