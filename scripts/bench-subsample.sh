@@ -41,9 +41,10 @@ for shape in bumpy-torus terrain; do
   done
 done
 
-# The David experiment in spirit: a lightly noisy scan of the paper's size at 98% power.
-din="$work/bumpy-torus-$david-noise0.0002.ply"
-[ -f "$din" ] || $ss -q generate --shape bumpy-torus --points "$david" --noise 0.0002 --seed 2 --out "$din"
+# The David experiment in spirit: a clean scan of the paper's size at 98% power (on a noisy
+# scan, 98% of the power would be mostly noise; see docs/subsampling.md).
+din="$work/bumpy-torus-$david-clean.ply"
+[ -f "$din" ] || $ss -q generate --shape bumpy-torus --points "$david" --seed 2 --out "$din"
 /usr/bin/time -f "%e %M" -o "$work/david.time" \
   $ss -q subsample "$din" "$work/david-out.ply" --keep-power 98% --report "$work/david.json"
 $ss -q compare "$work/david-out.ply" --truth "$din" --json > "$work/david-truth.json"
@@ -77,7 +78,7 @@ david_rows = [
     f"| Parseval estimate (max / RMS over patches) | {s['estimated_error']['max']:.2e} / {s['estimated_error']['rms']:.2e} | |",
     f"| measured: input points to output surface, RMS / max | {s['measured_error']['rms']:.2e} / {s['measured_error']['max']:.2e} | |",
     f"| output to the true surface, RMS / max | {dt['rms']:.2e} / {dt['max']:.2e} | |",
-    f"| input (noise 0.02%) to the true surface, RMS | {di['rms']:.2e} | |",
+    f"| input to the true surface, RMS (generator accuracy) | {di['rms']:.2e} | |",
     f"| wall time (whole command) / peak RSS | {float(secs):.1f} s / {int(kb)/1024:.0f} MiB | 147 s (10%) |",
 ]
 david_table = "\n".join(david_rows)
@@ -96,7 +97,7 @@ doc = ["# Subsampling benchmark", "",
        "noise, and voxel centroids average it only partly (voxels that straddle the noise band "
        "average one side of it).", "",
        f"## The David experiment in spirit ({david:,} points, 98% of the signal power)", "",
-       "A bumpy torus with noise 0.02% of the diagonal, `specstream subsample --keep-power 98%`.",
+       "A clean generated bumpy torus, `specstream subsample --keep-power 98%`.",
        "", david_table, ""]
 open("docs/benchmarks/subsampling.md", "w").write("\n".join(doc))
 PY

@@ -19,6 +19,9 @@ double seconds_since(Clock::time_point t0) {
 
 inline Eigen::Vector3d pos(const Point& p) { return {p.p[0], p.p[1], p.p[2]}; }
 
+// The smoothing of the geometry surface (see the constructor).
+constexpr const char* kGeometryFilter = "gaussian:wavelength=4s";
+
 // How far beyond its own normal cone a patch still claims samples (radians).
 constexpr double kClaimMargin = 10 * M_PI / 180;
 
@@ -65,12 +68,21 @@ ModelResampler::ModelResampler(const pipeline::SpectralModel& model, std::span<c
 
   geometry_.resize(np);
   profiles_.resize(np);
+  const spectral::FilterChain geometry_chain(
+      std::vector<spectral::FilterSpec>{spectral::parse_filter(kGeometryFilter)});
+  tbb::enumerable_thread_specific<spectral::Spectrum> spectra;
   surface_spacing_.assign(np, 0);
   surface_area_.assign(np, 0);
   for_each_patch(np, [&](uint32_t id) {
     const pipeline::PreparedPatch& p = patches[id];
     blend::PatchSurface& g = geometry_[id];
-    spectral::FftEngine::instance().inverse(p.spectrum, g.height);
+    // The geometry that claims, areas and validity are decided on: the surface smoothed at a
+    // few spacings, so that on a noisy scan (noise larger than the spacing) the slopes of the
+    // noise do not pass for the shape. Positions never come from it.
+    spectral::Spectrum& smooth = spectra.local();
+    smooth = p.spectrum;
+    geometry_chain.apply(smooth, smooth.du, smooth.dv, p.spacing);
+    spectral::FftEngine::instance().inverse(smooth, g.height);
     g.frame = p.frame;
     g.interior = p.interior;
     g.extended = p.extended;
@@ -269,7 +281,7 @@ std::vector<Point> ModelResampler::run(const ResampleOptions& options, ResampleS
     f.weight = p.weight;
     f.spacing = p.spacing;
     if (rate[id].cutoff_bin < 0) {
-      f.height = geometry_[id].height;
+      spectral::FftEngine::instance().inverse(p.spectrum, f.height);
       return;
     }
     spectral::Spectrum& s = spectra.local();

@@ -239,26 +239,31 @@ bool PointBuckets::near_data(double u, double v, double h, double radius,
     return false;
   const int ci = static_cast<int>(std::floor((u - u0_) / cell_));
   const int cj = static_cast<int>(std::floor((v - v0_) / cell_));
-  const double qu = u - u0_, qv = v - v0_;
-  double best = radius * radius;
-  int64_t best_k = -1;
+  const double qu = u - u0_, qv = v - v0_, r2 = radius * radius;
   const int reach = std::max(1, static_cast<int>(std::ceil(radius / cell_)));
+  // Over the points within `radius`: their count and the mean and spread of the site's signed
+  // distance to their tangent planes. Noise scatters the distances around zero; a site off the
+  // surface (an extrapolated fold) shifts their mean.
+  size_t count = 0;
+  double sum = 0, sum2 = 0;
   for (int j = std::max(0, cj - reach); j <= std::min(nv_ - 1, cj + reach); ++j)
     for (int i = std::max(0, ci - reach); i <= std::min(nu_ - 1, ci + reach); ++i) {
       const size_t c = size_t(j) * nu_ + i;
       for (uint32_t k = offsets_[c]; k < offsets_[c + 1]; ++k) {
         const double du = uvh_[k].x() - qu, dv = uvh_[k].y() - qv, dh = uvh_[k].z() - h;
-        const double d = du * du + dv * dv + dh * dh;
-        if (d < best || (d == best && best_k >= 0 && ids_[k] < ids_[best_k])) best = d, best_k = k;
+        if (du * du + dv * dv + dh * dh > r2) continue;
+        if (normals_.empty()) return true;
+        const Eigen::Vector3f& n = normals_[k];
+        const double d = du * n.x() + dv * n.y() + dh * n.z();
+        ++count;
+        sum += d;
+        sum2 += d * d;
       }
     }
-  if (best_k < 0) return false;
-  if (normals_.empty()) return true;
-  // The nearest point's tangent plane must pass near the site.
-  const Eigen::Vector3f& p = uvh_[best_k];
-  const Eigen::Vector3f& n = normals_[best_k];
-  return std::abs((p.x() - qu) * n.x() + (p.y() - qv) * n.y() + (p.z() - h) * n.z()) <=
-         plane_tolerance;
+  if (count == 0) return false;
+  const double mean = sum / count;
+  const double var = std::max(0.0, sum2 / count - mean * mean);
+  return std::abs(mean) <= plane_tolerance + 3 * std::sqrt(var / count);
 }
 
 uint32_t PointBuckets::nearest(double u, double v, double h, double h_tolerance) const {

@@ -112,8 +112,10 @@ class PointBuckets {
   // the frame (or none), `box` the region, `cell` ~ the point spacing.
   void build(std::span<const Eigen::Vector3d> uvh, std::span<const Eigen::Vector3d> normals,
              const sda::Rect2& box, double cell);
-  // The nearest point to (u, v, h) (3-D, in the frame) is within `radius`, and its tangent plane
-  // passes within `plane_tolerance` of (u, v, h) (the plane test only when normals were given).
+  // Some point lies within `radius` of (u, v, h) (3-D, in the frame), and (when normals were
+  // given) the mean signed distance of (u, v, h) to the tangent planes of the points within
+  // `radius` is within `plane_tolerance` plus three standard errors of that mean (noise
+  // scatters the distances around zero; a site on an extrapolated fold is off all of them).
   bool near_data(double u, double v, double h, double radius, double plane_tolerance) const;
   // Position in `uvh` of the nearest point in (u, v) (searched over growing rings) among those
   // within h_tolerance in height when any is (else the nearest of all), or UINT32_MAX.
@@ -133,7 +135,7 @@ class PointBuckets {
 
 // A neighbour as placement and evaluation see it.
 struct NeighbourRate {
-  const blend::PatchSurface* geometry = nullptr;  // unfiltered surface and blending weight
+  const blend::PatchSurface* geometry = nullptr;  // claim geometry and blending weight
   const blend::PatchSurface* filtered = nullptr;  // band-limited surface (evaluation only)
   double density = 0;
   uint32_t id = 0;
@@ -141,7 +143,7 @@ struct NeighbourRate {
 
 struct PatchSampling {
   uint32_t id = 0;
-  const blend::PatchSurface* geometry = nullptr;  // unfiltered (SDA) surface + weights
+  const blend::PatchSurface* geometry = nullptr;  // claim geometry (smoothed SDA) + weights
   const blend::PatchSurface* filtered = nullptr;  // band-limited surface (evaluation only)
   double density = 0;                             // samples per unit surface area
   double interval = 0;
@@ -153,8 +155,8 @@ struct PatchSampling {
   // the surface that project onto the same parameters are not "covering"). Also the radius of
   // the near-data test: a site needs an input point this close.
   double surface_tolerance = 0;
-  // The near-data point's tangent plane must pass this close to the site (model units): a site
-  // on an extrapolated part of the height field lies off every input point's plane.
+  // The nearby points' tangent planes must pass this close to the site on average (model units):
+  // a site on an extrapolated part of the height field lies off all of them.
   double plane_tolerance = std::numeric_limits<double>::infinity();
   // The home claims a site only where its blending weight is at least this: farther than about
   // an overlap width from its own points its surface is an extrapolation, and some other patch
@@ -180,7 +182,8 @@ SiteCover evaluate_cover(const PatchSampling& ctx, double u, double v,
                          std::span<uint8_t> covering);
 
 // Whether input data supports the home surface at a site: an input point the patch sees lies
-// within ctx.surface_tolerance of it in 3-D, with its tangent plane within ctx.plane_tolerance (so neither the scan's edge nor a hole is filled, and
+// within ctx.surface_tolerance of it in 3-D and the nearby tangent planes pass within
+// ctx.plane_tolerance of it on average (so neither the scan's edge nor a hole is filled, and
 // a steep or folded part that the height field only extrapolates over is not supported by the
 // points of another sheet at the same parameters). True without buckets.
 bool site_supported(const PatchSampling& ctx, const SiteCover& cover);
