@@ -58,7 +58,7 @@ function(specstream_add_module name)
   target_link_libraries(specstream INTERFACE specstream_${name})
 endfunction()
 
-foreach(module core geom io store synth bsp layout sda spectral blend resample pipeline)
+foreach(module core geom io normals store synth bsp layout sda spectral blend resample render pipeline)
   if(EXISTS ${PROJECT_SOURCE_DIR}/src/${module}/CMakeLists.txt)
     add_subdirectory(src/${module})
   endif()

@@ -50,6 +50,7 @@ class PeakSampler {
     if (thread_.joinable()) thread_.join();
     return peak_.load();
   }
+  uint64_t peak() const { return peak_.load(); }
 
  private:
   void run() {
@@ -230,13 +231,14 @@ void ordered_stream(uint32_t count, uint32_t in_flight, Make&& make, Consume&& c
 
 MemoryPlan plan_memory(uint64_t budget, int threads) {
   MemoryPlan m;
-  m.chunk_cache = budget / 4;
-  m.surface_cache = budget / 4;
+  m.chunk_cache = budget / 8;
+  m.surface_cache = budget / 8;
   m.bsp_buffers = budget / 3;
-  // A patch in flight holds its points, its output and its neighbours' surfaces (about 1 MiB
-  // for 4,000-point patches); keep the pipeline full but inside an eighth of the budget.
-  const uint64_t per_patch = 1ull << 20;
-  m.in_flight = static_cast<uint32_t>(std::clamp<uint64_t>(budget / 8 / per_patch, 2,
+  // A patch in flight holds its points and its neighbours' candidate points (about 4 MiB for
+  // 4,000-point patches with a dozen neighbours); keep the pipeline full but inside a quarter
+  // of the budget.
+  const uint64_t per_patch = 4ull << 20;
+  m.in_flight = static_cast<uint32_t>(std::clamp<uint64_t>(budget / 4 / per_patch, 2,
                                                            uint64_t(4 * std::max(1, threads))));
   return m;
 }
@@ -279,6 +281,7 @@ LayoutReport layout_job(const std::string& input_store, const std::string& job_d
   }
   bsp::write_block_tree(tree, job_file(job_dir, "blocks.bin"));
   report.seconds_bsp = seconds_since(t0);
+  report.peak_private_bsp = sampler.peak();
   report.points = tree.points;
   report.blocks = tree.block_count();
 
@@ -291,10 +294,15 @@ LayoutReport layout_job(const std::string& input_store, const std::string& job_d
     // Blocks are read sequentially: two decoded chunks are all the cache this pass needs.
     store::ReaderOptions ro;
     ro.cache_bytes = std::min<uint64_t>(plan.chunk_cache, 2 * 65536 * sizeof(Point) + 4096);
+    // (bsp.store keeps the default 65,536-point chunks: it is read once, in order.)
     store::StoreReader bsp_points(bsp_store, ro);
     fs::remove_all(points_store);
     store::WriterOptions wo;
     wo.store_id = bsp_points.store_id() ^ 0x5bd1e9955bd1e995ull;
+    wo.batch_chunks = 1;  // compression runs behind the layout; a deeper queue only costs memory
+    // Small chunks: patches read a few thousand points at random places, and every decoded
+    // chunk a patch in flight holds counts against the budget whether the cache kept it or not.
+    wo.chunk_points = 16384;
     store::StoreWriter writer(points_store, bsp_points.attributes(), wo);
     std::vector<Point> block, ordered;
     uint64_t written = 0;
@@ -331,6 +339,7 @@ LayoutReport layout_job(const std::string& input_store, const std::string& job_d
   }
   fs::remove_all(bsp_store);  // points.store holds the same points in the final order
   report.patches = static_cast<uint32_t>(patches.size());
+  report.peak_private_clustering = sampler.peak();
 
   // 3. Neighbours across block borders: patches of adjacent blocks whose boxes, grown by two
   //    point spacings, touch.

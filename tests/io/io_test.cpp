@@ -753,9 +753,9 @@ TEST(MalformedFs, CommitRefusesWrongCount) {
               "cannot write '" + out + "': more points than the 11 announced");
   }
   EXPECT_FALSE(fs::exists(out));
-  EXPECT_EQ(error_of([&] { io::create_point_writer(tmp("x.las"), {}, 1); }),
-            "cannot write '" + tmp("x.las") +
-                "': unknown output format; expected a .ply, .xyz, .pts, .txt or .csv name");
+  EXPECT_EQ(error_of([&] { io::create_point_writer(tmp("x.abc"), {}, 1); }),
+            "cannot write '" + tmp("x.abc") +
+                "': unknown output format; expected a .ply, .xyz, .pts, .txt, .csv or .las name");
 }
 
 // Bounded memory: a reader never allocates by header count, and its working set is the buffer.

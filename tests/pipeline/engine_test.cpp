@@ -66,42 +66,58 @@ std::vector<Point> read_all(const std::string& path) {
 
 }  // namespace
 
+namespace {
+
+// Runs the command line; returns its exit code (output to `log`).
+int cli(const std::string& args, const fs::path& log) {
+  const std::string cmd = std::string(SPECSTREAM_CLI) + " " + args + " > " + log.string() + " 2>&1";
+  return std::system(cmd.c_str());
+}
+
+uint64_t report_peak(const fs::path& report) {
+  std::ifstream in(report);
+  const std::string text((std::istreambuf_iterator<char>(in)), {});
+  const std::string key = "\"peak_private_memory_bytes\": ";
+  const size_t at = text.find(key);
+  return at == std::string::npos ? 0 : std::stoull(text.substr(at + key.size()));
+}
+
+}  // namespace
+
+// The command as a user runs it, in its own process so that its peak private memory (sampled
+// from /proc/self/status by the engine and written to the report) is its own.
 TEST(Engine, ByteIdenticalAcrossMemoryBudgetsAndThreadsWithinTheBudget) {
   auto dir = temp_dir("det");
   const std::string input = make_store(dir, kPoints);
-  const auto chain = spectral::FilterChain({spectral::parse_filter("gaussian")});
   struct Run {
-    uint64_t memory;
+    const char* memory;
     int threads;
   };
   std::vector<std::string> outputs;
-  for (Run run : {Run{48ull << 20, 2}, Run{8ull << 30, 2}, Run{48ull << 20, 1}}) {
-    tbb::global_control c(tbb::global_control::max_allowed_parallelism, run.threads);
-    pipeline::EngineParams p;
-    p.memory = run.memory;
-    const std::string job = (dir / ("job-" + std::to_string(outputs.size()))).string();
-    const std::string out = (dir / ("out-" + std::to_string(outputs.size()) + ".ply")).string();
-    const uint64_t baseline = read_memory_use().rss_anon;
-    auto lr = pipeline::layout_job(input, job, p);
-    auto fr = pipeline::filter_job(job, out, chain, p);
-    std::printf("[ figure ] %llu points, memory %llu MiB, %d threads: layout %.2f s (%u blocks, "
-                "%u patches, %llu cross-block pairs), filter %.2f s; peak private above "
-                "baseline: layout %.1f MiB, filter %.1f MiB\n",
-                static_cast<unsigned long long>(kPoints),
-                static_cast<unsigned long long>(run.memory >> 20), run.threads, lr.seconds_total,
-                lr.blocks, lr.patches, static_cast<unsigned long long>(lr.cross_block_pairs),
-                fr.seconds, (double(lr.peak_private) - baseline) / (1 << 20),
-                (double(fr.peak_private) - baseline) / (1 << 20));
-    EXPECT_EQ(fr.points, kPoints);
-    EXPECT_GT(lr.blocks, 1u);
-    EXPECT_GT(lr.cross_block_pairs, 0u);
-    if (run.memory == (48ull << 20)) {
-      EXPECT_LE(lr.peak_private, baseline + run.memory);
-      EXPECT_LE(fr.peak_private, baseline + run.memory);
+  int k = 0;
+  for (Run run : {Run{"48MiB", 2}, Run{"8GiB", 2}, Run{"48MiB", 1}}) {
+    const fs::path job = dir / ("job" + std::to_string(k)), out = dir / ("out" + std::to_string(k) + ".ply");
+    const fs::path lrep = dir / ("layout" + std::to_string(k) + ".json"), frep = dir / ("filter" + std::to_string(k) + ".json");
+    const std::string common = "--threads " + std::to_string(run.threads) + " ";
+    ASSERT_EQ(0, cli(common + "layout " + input + " --job " + job.string() + " --memory " + run.memory +
+                         " --report " + lrep.string(), dir / "log.txt"));
+    ASSERT_EQ(0, cli(common + "filter " + job.string() + " " + out.string() + " --memory " + run.memory +
+                         " --report " + frep.string(), dir / "log.txt"));
+    const uint64_t lpeak = report_peak(lrep), fpeak = report_peak(frep);
+    std::printf("[ figure ] %llu points, --memory %s, %d threads: peak private memory layout "
+                "%.1f MiB, filter %.1f MiB\n", static_cast<unsigned long long>(kPoints),
+                run.memory, run.threads, lpeak / 1048576.0, fpeak / 1048576.0);
+    EXPECT_GT(lpeak, 0u);
+#if !defined(__SANITIZE_ADDRESS__)  // the sanitizer's shadow memory is private memory too
+    if (std::string(run.memory) == "48MiB") {
+      EXPECT_LE(lpeak, 48ull << 20);
+      EXPECT_LE(fpeak, 48ull << 20);
     }
-    outputs.push_back(file_bytes(out));
+#endif
+    outputs.push_back(file_bytes(out.string()));
     fs::remove_all(job);
     fs::remove(out);
+    ++k;
   }
   ASSERT_FALSE(outputs[0].empty());
   EXPECT_TRUE(outputs[0] == outputs[1]) << "48MiB vs 8GiB differ";

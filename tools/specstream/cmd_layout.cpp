@@ -24,13 +24,16 @@ pipeline::LayoutReport layout_and_report(const std::string& store, const std::st
                 format_bytes(engine.memory).c_str(), job.c_str(),
                 format_bytes(r.disk_bytes).c_str());
   note(line);
+  note("  peak private memory by phase: BSP " + format_bytes(r.peak_private_bsp) +
+       ", clustering " + format_bytes(r.peak_private_clustering) + ", records " +
+       format_bytes(r.peak_private));
   return r;
 }
 
 namespace {
 
 struct LayoutOptions {
-  std::string store, job, memory;
+  std::string store, job, memory, report;
   pipeline::EngineParams engine;
 };
 
@@ -41,6 +44,7 @@ CommandRegistration reg("layout", 40, [](CLI::App& app) {
   sub->add_option("store", o->store, "Input point store (from `specstream import`)")->required();
   sub->add_option("--job", o->job, "Job directory to create (layout, records)")->required();
   add_layout_options(sub, o->engine, o->memory);
+  sub->add_option("--report", o->report, "Write a JSON run report here");
   sub->footer(
       "Examples:\n"
       "  specstream import scan.ply --store scan.store\n"
@@ -50,7 +54,27 @@ CommandRegistration reg("layout", 40, [](CLI::App& app) {
     ThreadLimit threads;
     pipeline::EngineParams engine = o->engine;
     apply_memory_option(o->memory, engine);
-    layout_and_report(o->store, o->job, engine);
+    auto r = layout_and_report(o->store, o->job, engine);
+    if (!o->report.empty()) {
+      nlohmann::ordered_json j;
+      j["command"] = "layout";
+      j["version"] = SPECSTREAM_VERSION;
+      j["store"] = o->store;
+      j["job"] = o->job;
+      j["points"] = r.points;
+      j["blocks"] = r.blocks;
+      j["patches"] = r.patches;
+      j["cross_block_neighbour_pairs"] = r.cross_block_pairs;
+      j["overlap_points"] = r.overlap_points;
+      j["seconds"] = {{"bsp", r.seconds_bsp},           {"clustering", r.seconds_clustering},
+                      {"patch_merging", r.seconds_merging}, {"neighbours", r.seconds_neighbours},
+                      {"sda_and_records", r.seconds_records}, {"total", r.seconds_total}};
+      j["points_per_second"] = r.points / r.seconds_total;
+      j["peak_private_memory_bytes"] = r.peak_private;
+      j["memory_budget_bytes"] = engine.memory;
+      j["disk_bytes"] = r.disk_bytes;
+      write_report(o->report, j);
+    }
   });
 });
 

@@ -28,7 +28,7 @@ namespace specstream::pipeline {
 
 struct EngineParams {
   SpectralParams spectral;
-  uint32_t block_points = 131072;  // points per BSP block (a layout parameter)
+  uint32_t block_points = 65536;   // points per BSP block (a layout parameter)
   uint64_t memory = 1ull << 30;    // budget for private memory (bytes)
 };
 
@@ -49,6 +49,7 @@ struct LayoutReport {
   double seconds_bsp = 0, seconds_clustering = 0, seconds_merging = 0, seconds_neighbours = 0,
          seconds_records = 0, seconds_total = 0;
   uint64_t peak_private = 0;  // largest RssAnon seen while it ran (bytes)
+  uint64_t peak_private_bsp = 0, peak_private_clustering = 0;  // the same, up to those phases
   uint64_t disk_bytes = 0;    // size of the job directory
 };
 
