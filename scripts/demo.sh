@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The main job on a built-in input: sets up, generates a noisy scan whose true surface is known,
 # imports it into a chunked point store, denoises it with a spectral Gaussian low-pass (and
-# writes a JSON run report), and measures input and output against the true surface.
+# writes a JSON run report), measures input and output against the true surface, subsamples
+# the result by Fourier sampling and renders a before/after picture and the patch layout.
 # Outputs go to demo-out/ (or $1).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -20,5 +21,12 @@ echo "== distance to the true surface: the noisy input"
 $ss compare "$out/noisy.ply" "$out/noisy.ply" | grep -E "true surface|distance|exact normals"
 echo "== distance to the true surface: the denoised output"
 $ss compare "$out/denoised.ply" "$out/noisy.ply" | grep -E "true surface|distance|exact normals"
+echo "== subsample the denoised scan, keeping 98% of each patch's signal power"
+$ss subsample "$out/denoised.ply" "$out/subsampled.ply" --keep-power 98% --report "$out/subsample.json"
+echo "== pictures: before/after pair, and the patch layout"
+$ss render "$out/noisy.ply" "$out/before-after.png" --compare "$out/denoised.ply" --width 1200 --height 500
+$ss render "$out/noisy.ply" "$out/patches.png" --color patch
 echo
-echo "outputs: $out/noisy.ply (input), $out/noisy.store, $out/denoised.ply, $out/report.json"
+echo "outputs in $out/:"
+echo "  noisy.ply (input), noisy.store (its point store), denoised.ply, report.json,"
+echo "  subsampled.ply, subsample.json, before-after.png, patches.png"

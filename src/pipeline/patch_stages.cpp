@@ -38,6 +38,19 @@ double mean_spacing(std::span<const Eigen::Vector3d> uvh, const sda::Rect2& box,
   return std::sqrt(std::min(area, occupied * cw * ch) / n);
 }
 
+// Smallest n' >= n whose only prime factors are 2, 3 and 5. Grid sides are rounded up to
+// these so that FFTW sees few distinct (and fast) transform sizes: every new size costs a plan
+// made under the planner's lock, and a layout of thousands of patches would otherwise plan
+// almost once per patch.
+int fft_friendly(int n) {
+  for (int m = std::max(n, 2);; ++m) {
+    int r = m;
+    for (int p : {2, 3, 5})
+      while (r % p == 0) r /= p;
+    if (r == 1) return m;
+  }
+}
+
 }  // namespace
 
 void fit_patch(std::span<const Point> interior, const geom::NormalCone& cone,
@@ -77,8 +90,11 @@ void fit_patch(std::span<const Point> interior, const geom::NormalCone& cone,
     s.uvh.push_back(local);
   }
   out.overlap_points = static_cast<uint32_t>(overlap.size());
-  grid.set_geometry(out.extended, sda::grid_size(out.extended.width(), out.extended.height(),
-                                                 s.uvh.size(), params.kappa));
+  sda::GridSize size =
+      sda::grid_size(out.extended.width(), out.extended.height(), s.uvh.size(), params.kappa);
+  size.nu = fft_friendly(size.nu);
+  size.nv = fft_friendly(size.nv);
+  grid.set_geometry(out.extended, size);
   s.solver.fit(s.uvh, grid);
   double se = 0;
   for (size_t k = 0; k < n_interior; ++k) {
