@@ -4,6 +4,9 @@
 #include <tbb/parallel_for.h>
 
 #include <boost/interprocess/file_mapping.hpp>
+#include <sys/mman.h>
+#include <unistd.h>
+
 #include <boost/interprocess/mapped_region.hpp>
 #include <filesystem>
 #include <list>
@@ -210,6 +213,13 @@ void StoreReader::for_each_chunk(const std::function<void(const ChunkView&)>& fn
   for (const ChunkInfo& c : impl_->manifest.chunks) {
     points.resize(c.point_count);
     impl_->decode(c.id, raw, points.data());
+    // A sequential pass never comes back: hand the chunk's mapped file pages back to the
+    // kernel now, so a pass over a store of any size keeps a flat resident set (the pages are
+    // read again from the file if anyone touches them later).
+    const uintptr_t page = static_cast<uintptr_t>(::sysconf(_SC_PAGESIZE));
+    const uintptr_t lo = reinterpret_cast<uintptr_t>(impl_->base + c.offset) & ~(page - 1);
+    const uintptr_t hi = reinterpret_cast<uintptr_t>(impl_->base + c.offset + c.compressed_size) & ~(page - 1);
+    if (hi > lo) ::madvise(reinterpret_cast<void*>(lo), hi - lo, MADV_DONTNEED);
     fn(ChunkView{c.id, c.first_point, points.data(), points.size()});
   }
 }
