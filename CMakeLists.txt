@@ -34,9 +34,13 @@ if(SPECSTREAM_WERROR)
   target_compile_options(specstream_options INTERFACE -Werror)
 endif()
 if(SPECSTREAM_SANITIZE)
+  # UBSan's vptr check is off: oneTBB's flow graph (2021.8) casts its task objects down in a
+  # way the check flags inside TBB's own headers (_flow_graph_impl.h), which stops every
+  # flow-graph run. Every other UBSan check stays on and fatal.
   target_compile_options(specstream_options INTERFACE -fsanitize=address,undefined
-                         -fno-sanitize-recover=all -fno-omit-frame-pointer)
-  target_link_options(specstream_options INTERFACE -fsanitize=address,undefined)
+                         -fno-sanitize=vptr -fno-sanitize-recover=all -fno-omit-frame-pointer)
+  target_link_options(specstream_options INTERFACE -fsanitize=address,undefined
+                      -fno-sanitize=vptr)
 endif()
 
 # Each module is its own static library, specstream_<module>, linking only the modules below it
