@@ -1,0 +1,16 @@
+# Peer benchmark driver: a separate CMake project, never part of the default build or CI.
+# Configured by scripts/bench-peers.sh.
+cmake_minimum_required(VERSION 3.20)
+project(specstream_peers CXX)
+set(CMAKE_CXX_STANDARD 17)
+set(CMAKE_CXX_STANDARD_REQUIRED ON)
+if(NOT CMAKE_BUILD_TYPE)
+  set(CMAKE_BUILD_TYPE Release)
+endif()
+find_package(CGAL REQUIRED)
+find_package(Eigen3 3.3 REQUIRED NO_MODULE)
+find_package(TBB REQUIRED)
+add_executable(cgal_peer cgal_peer.cpp)
+target_link_libraries(cgal_peer PRIVATE CGAL::CGAL Eigen3::Eigen TBB::tbb)
+target_compile_definitions(cgal_peer PRIVATE CGAL_EIGEN3_ENABLED CGAL_LINKED_WITH_TBB)
+target_compile_options(cgal_peer PRIVATE -Wall -Wextra)
