@@ -74,6 +74,73 @@ import json, sys, platform, datetime, os, subprocess
 n, work, k = int(sys.argv[1]), sys.argv[2], sys.argv[3]
 shapes = sys.argv[4:]
 load = lambda p: json.load(open(p))
+DOC = """# Peer benchmark: specstream vs CGAL (smoothing, subsampling)
+
+First table of the peer comparison: specstream's spectral smoothing and subsampling set beside
+the point-set smoothing (jet fitting, bilateral) and simplification (grid, hierarchy) of CGAL on
+the same noisy generated scans, measured against the true surface. PCL and Open3D are the next
+peers; they are not installed in this pass.
+
+Machine and run: {machine}. Inputs: {n} points per surface.
+
+Reproduce (installs libcgal-dev, libeigen3-dev, libtbb-dev if missing, builds the driver
+`bench/peers/cgal_peer` as a separate CMake project in /tmp/build-peers — it is not part of the
+default build or CI — generates the inputs, runs everything and rewrites this file):
+
+    scripts/bench-peers.sh            # 1,000,000 points; an argument sets another size
+
+The commands it runs, per surface (`IN` = the generated input, `N` = specstream's output count):
+
+    specstream generate --shape bumpy-torus|terrain --points 1000000 --noise 0.002 --seed 1 --out IN
+    specstream filter IN OUT --filter gaussian                  # default wavelength 4s (sigma 0.75s)
+    cgal_peer jet_smooth IN OUT --k 24                          # + jet_estimate_normals, k = 24
+    cgal_peer bilateral IN OUT --k 24 --sharpness 25 --iterations 3
+    specstream subsample IN OUT --target-points 10% --no-measure
+    cgal_peer grid IN OUT --target N                            # cell size bisected to N +-1%
+    cgal_peer hierarchy IN OUT --target N                       # cluster size bisected to N +-1%
+    specstream compare OUT --truth IN --json                    # distances and normal angles
+    /usr/bin/time -f "%e %M" ...                                # wall seconds, peak RSS
+
+## Parameters
+
+- specstream: documented defaults throughout (patches of 25-100 points per leaf, at most 4000
+  per patch, 10% overlap, kappa 1; `gaussian` has its gain 1/2 at a wavelength of 4 mean
+  spacings; `--target-points 10%` searches the error bound for 10% +-1% of the input).
+  Threads: both cores.
+- CGAL 5.5 (Debian, header only), Epick kernel, `Parallel_if_available_tag` with oneTBB.
+  `jet_smooth_point_set(k = 24)` moves points but leaves their normals alone, so the driver
+  re-estimates normals with `jet_estimate_normals(k = 24)`, oriented like the input's; both are
+  in the algorithm time. `bilateral_smooth_point_set(k = 24, sharpness_angle = 25)` run 3 times
+  (it updates the normals itself). `grid_simplify_point_set(cell)` and
+  `hierarchy_simplify_point_set(size, maximum_variation = 1/3)` with the cell or cluster size
+  bisected for specstream's output count:
+{params}
+
+## Smoothing
+
+{smooth}
+
+## Subsampling to 10%
+
+{sub}
+
+How to read the tables: *wall s* is the whole process (reading and writing the PLY included;
+for grid and hierarchy also the parameter search); *algorithm s* is the algorithm alone (for
+specstream the run report's total minus read and write, which for `subsample --target-points`
+includes its own count search; for CGAL the driver's timer around the call); *time
+specstream:peer* is the ratio of the algorithm times (below 1: specstream faster). Distances
+are from every output point to the exact surface, model units, with the RMS also relative to
+the bounding-box diagonal. Normal error is the angle to the exact normal at the nearest surface
+point. Grid and hierarchy simplification pick a subset of the input points with the input's
+normals, and the generator writes exact normals, so their normal error is not comparable
+(shown as *input normals kept*); their points keep the input's full noise.
+
+## Where specstream falls short
+
+Generated from the numbers above: every peer that beats specstream on a column.
+
+{short}
+"""
 
 def row(shape, tag, label, ss_alg, subset=False):
     wall, kib = open(f"{work}/{shape}-{tag}.time").read().split()[:2]
@@ -129,6 +196,34 @@ tables = {"smooth": "\n".join(smooth), "sub": "\n".join(sub),
                               f"wall time, not in the algorithm time)" for (s, m), (p, pr, t) in params.items()),
           "machine": machine, "n": f"{n:,}"}
 json.dump(tables, open(f"{work}/tables.json", "w"))
+
+# Where specstream falls short: every peer row that beats it on time, memory, RMS or max.
+short = []
+def parse(tag, s):
+    wall, kib = open(f"{work}/{s}-{tag}.time").read().split()[:2]
+    t = load(f"{work}/{s}-{tag}-truth.json")["truth"]
+    return {"wall": float(wall), "mem": int(kib) / 1024, "rms": t["distance"]["rms"],
+            "max": t["distance"]["max"], "nrms": t["normal_angle_deg"]["rms"]}
+for s in shapes:
+    for ss_tag, peers in (("ss-gaussian", ("cgal-jet", "cgal-bilateral")),
+                          ("ss-sub", ("cgal-grid", "cgal-hierarchy"))):
+        a = parse(ss_tag, s)
+        for p in peers:
+            b = parse(p, s)
+            worse = []
+            if b["wall"] < a["wall"]: worse.append(f"wall time {a['wall']:.1f} s vs {b['wall']:.1f} s")
+            if b["mem"] < a["mem"]: worse.append(f"peak memory {a['mem']:.0f} vs {b['mem']:.0f} MiB")
+            if b["rms"] < a["rms"]: worse.append(f"RMS {a['rms']:.3g} vs {b['rms']:.3g}")
+            if b["max"] < a["max"]: worse.append(f"max {a['max']:.3g} vs {b['max']:.3g}")
+            if ss_tag == "ss-gaussian" and b["nrms"] < a["nrms"]:
+                worse.append(f"normal RMS {a['nrms']:.2f}° vs {b['nrms']:.2f}°")
+            if worse:
+                short.append(f"- {s}, against CGAL {p[5:]}: specstream is behind on " +
+                             "; ".join(worse) + ".")
+tables["short"] = "\n".join(short) if short else "- nowhere in this run."
+
+doc = DOC.format(**tables)
+open("docs/benchmarks/peers.md", "w").write(doc)
 print("## Smoothing\n" + tables["smooth"] + "\n\n## Subsampling to 10%\n" + tables["sub"])
 print("\n" + tables["params"] + "\n\n" + machine)
 PY
