@@ -47,6 +47,9 @@ timed() {
 
 runs=()
 for shape in bumpy-torus terrain; do
+  runs+=("$shape")
+  # PEERS_REPORT_ONLY=1 rewrites the tables from the results already in BENCH_DIR.
+  [ -n "${PEERS_REPORT_ONLY:-}" ] && continue
   in="$work/$shape-$n-noise$noise.ply"
   [ -f "$in" ] || $ss -q generate --shape "$shape" --points "$n" --noise "$noise" --seed 1 --out "$in"
   $ss -q compare "$in" --truth "$in" --json > "$work/$shape-input-truth.json"
@@ -66,7 +69,6 @@ for shape in bumpy-torus terrain; do
   for m in ss-gaussian cgal-jet cgal-bilateral ss-sub cgal-grid cgal-hierarchy; do
     $ss -q compare "$work/$shape-$m.ply" --truth "$in" --json > "$work/$shape-$m-truth.json"
   done
-  runs+=("$shape")
 done
 
 python3 - "$n" "$work" "$k" "${runs[@]}" <<'PY'
@@ -134,6 +136,24 @@ the bounding-box diagonal. Normal error is the angle to the exact normal at the 
 point. Grid and hierarchy simplification pick a subset of the input points with the input's
 normals, and the generator writes exact normals, so their normal error is not comparable
 (shown as *input normals kept*); their points keep the input's full noise.
+
+Caveats of this first pass:
+
+- `bilateral_smooth_point_set` starts from the input normals, and the generator writes the
+  *exact* normals, so bilateral smoothing is handed perfect normals it would not have on a real
+  scan; its normal error (and part of its distance error) reflects that. specstream and the
+  jet pass estimate normals from the noisy positions only. A fairer next run gives every method
+  normals estimated from the noisy points (`specstream normals`) as input.
+- At 1 M points and noise of 0.2% of the diagonal the noise sigma (~0.008 on the torus) is
+  about two point spacings, so a 24-neighbourhood sees mostly noise: the jet fit with the CGAL-documented k = 24 under-smooths,
+  and the normal errors of every estimator that looks at a small neighbourhood are large.
+  Neither k nor specstream's filter width was tuned to the noise here; both use defaults.
+- `hierarchy_simplify_point_set` takes an integer cluster size, so the bisection cannot always
+  hit the count within 1% (the bisection ended at size 14 for both surfaces); its row holds a
+  few percent more points than specstream's.
+- Grid and hierarchy keep input points, so they do not denoise; specstream's subsampling
+  resamples the band-limited surface, which is why its distances are smaller at equal count.
+- The machine's 2 cores were shared with other jobs during the run; times are indicative.
 
 ## Where specstream falls short
 
