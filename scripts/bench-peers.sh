@@ -145,7 +145,8 @@ Caveats of this first pass:
   jet pass estimate normals from the noisy positions only. A fairer next run gives every method
   normals estimated from the noisy points (`specstream normals`) as input.
 - At 1 M points and noise of 0.2% of the diagonal the noise sigma (~0.008 on the torus) is
-  about two point spacings, so a 24-neighbourhood sees mostly noise: the jet fit with the CGAL-documented k = 24 under-smooths,
+  about two point spacings, so a 24-neighbourhood sees mostly noise: the jet fit with k = 24
+  under-smooths,
   and the normal errors of every estimator that looks at a small neighbourhood are large.
   Neither k nor specstream's filter width was tuned to the noise here; both use defaults.
 - `hierarchy_simplify_point_set` takes an integer cluster size, so the bisection cannot always
