@@ -1,4 +1,5 @@
 // The persisted top tree (docs/bsp-format.md): serialisation, validation, adjacency.
+#include "specstream/core/bytes.hpp"
 #include "specstream/bsp/block_tree.hpp"
 
 #include <algorithm>
@@ -25,23 +26,9 @@ constexpr uint64_t kMaxNodes = 1ull << 26;
 
 static_assert(sizeof(double) == 8 && sizeof(float) == 4, "IEEE-754 sizes expected");
 
-template <class T>
-void put(std::vector<uint8_t>& out, size_t at, T v) {
-  std::memcpy(out.data() + at, &v, sizeof(T));
-}
-
-template <class T>
-T get(const uint8_t* p, size_t at) {
-  T v;
-  std::memcpy(&v, p + at, sizeof(T));
-  return v;
-}
-
-std::string hex(uint64_t v) {
-  char buf[24];
-  std::snprintf(buf, sizeof buf, "0x%016llx", static_cast<unsigned long long>(v));
-  return buf;
-}
+using bytes::get;
+using bytes::hex;
+using bytes::put;
 
 uint64_t node_offset(size_t i) {
   return kHeaderBytes + uint64_t(kNodeBytes) * i;

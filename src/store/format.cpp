@@ -8,6 +8,7 @@
 #include <cstring>
 #include <filesystem>
 
+#include "specstream/core/bytes.hpp"
 #include "specstream/core/checksum.hpp"
 #include "specstream/core/error.hpp"
 
@@ -32,23 +33,9 @@ bool is_store(const std::string& dir) {
 namespace format {
 namespace {
 
-template <class T>
-void put(std::vector<uint8_t>& out, size_t at, T v) {
-  std::memcpy(out.data() + at, &v, sizeof(T));
-}
-
-template <class T>
-T get(const uint8_t* p, size_t at) {
-  T v;
-  std::memcpy(&v, p + at, sizeof(T));
-  return v;
-}
-
-std::string hex(uint64_t v) {
-  char buf[24];
-  std::snprintf(buf, sizeof buf, "0x%016llx", static_cast<unsigned long long>(v));
-  return buf;
-}
+using bytes::get;
+using bytes::hex;
+using bytes::put;
 
 [[noreturn]] void fail(const std::string& path, uint64_t offset, const std::string& what) {
   throw FormatError::at_offset(path, offset, what);
