@@ -21,14 +21,6 @@ struct FilterOptions {
   pipeline::EngineParams engine;
 };
 
-std::vector<spectral::FilterSpec> parse_filters(const std::vector<std::string>& texts) {
-  std::vector<spectral::FilterSpec> specs;
-  for (const auto& f : texts)
-    for (auto& s : spectral::parse_filter_chain(f)) specs.push_back(s);
-  if (specs.empty()) specs.push_back(spectral::parse_filter("gaussian"));
-  return specs;
-}
-
 std::string filter_text(const std::vector<spectral::FilterSpec>& specs) {
   std::string t;
   for (const auto& s : specs) t += (t.empty() ? "" : ";") + s.text;

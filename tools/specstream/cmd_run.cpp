@@ -42,10 +42,7 @@ void run(const RunOptions& o) {
            " invalid points were skipped");
   }
   layout_and_report(store_dir, job, engine);
-  std::vector<spectral::FilterSpec> specs;
-  for (const auto& f : o.filters)
-    for (auto& s : spectral::parse_filter_chain(f)) specs.push_back(s);
-  if (specs.empty()) specs.push_back(spectral::parse_filter("gaussian"));
+  const auto specs = parse_filters(o.filters);
   auto r = pipeline::filter_job(job, o.output, spectral::FilterChain(specs), engine, o.ascii);
   note("filter: " + std::to_string(r.points) + " points, " + std::to_string(r.patches) +
        " patches in " + std::to_string(r.seconds) + " s; peak private memory " +

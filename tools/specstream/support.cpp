@@ -104,6 +104,14 @@ void add_layout_options(CLI::App* sub, pipeline::EngineParams& p, std::string& m
                   "Memory budget for caches and patches in flight, e.g. 512MiB (default 1GiB)");
 }
 
+std::vector<spectral::FilterSpec> parse_filters(const std::vector<std::string>& texts) {
+  std::vector<spectral::FilterSpec> specs;
+  for (const auto& f : texts)
+    for (auto& s : spectral::parse_filter_chain(f)) specs.push_back(s);
+  if (specs.empty()) specs.push_back(spectral::parse_filter("gaussian"));
+  return specs;
+}
+
 void apply_memory_option(const std::string& memory_text, pipeline::EngineParams& params) {
   if (!memory_text.empty()) params.memory = parse_byte_size(memory_text);
   if (params.memory < (16ull << 20))

@@ -54,6 +54,9 @@ namespace specstream::cli {
 // Layout and SDA parameters (--leaf-min ... --kappa), bound to `params.spectral`, and
 // --block-points; `memory_text` receives --memory (parsed by engine_memory()).
 void add_layout_options(CLI::App* sub, pipeline::EngineParams& params, std::string& memory_text);
+// The --filter options as one chain (repeated options and ';' both chain); `gaussian` when
+// none is given.
+std::vector<spectral::FilterSpec> parse_filters(const std::vector<std::string>& texts);
 // Parses the --memory text ("1GiB" default) into params.memory (UsageError on bad text).
 void apply_memory_option(const std::string& memory_text, pipeline::EngineParams& params);
 
