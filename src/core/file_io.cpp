@@ -258,9 +258,9 @@ void make_dirs(const std::string& dir) {
   if (ec) throw IoError("create directory", dir, ec.value());
 }
 
-AtomicFile::AtomicFile(std::string final_path, size_t buffer_bytes)
-    : final_path_(std::move(final_path)), buffer_(buffer_bytes) {
-  temp_path_ = final_path_ + ".tmp." + std::to_string(::getpid());
+AtomicFile::AtomicFile(std::string final_path, size_t buffer_bytes, std::string temp_path)
+    : final_path_(std::move(final_path)), temp_path_(std::move(temp_path)), buffer_(buffer_bytes) {
+  if (temp_path_.empty()) temp_path_ = final_path_ + ".tmp." + std::to_string(::getpid());
   if (int e = fault_check(Op::Open)) throw IoError("create", temp_path_, e);
   do {
     fd_ = ::open(temp_path_.c_str(), O_WRONLY | O_CREAT | O_TRUNC | O_CLOEXEC, 0644);

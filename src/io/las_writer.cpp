@@ -114,6 +114,9 @@ class LasWriter final : public PointWriter {
     }
   }
 
+  std::string checkpoint() override { throw Error("checkpoint: not implemented yet"); }
+  void abandon() override { throw Error("abandon: not implemented yet"); }
+
  private:
   size_t record_length() const { return colour_ ? 26 : 20; }
 

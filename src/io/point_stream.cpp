@@ -17,6 +17,16 @@ std::string lower(std::string s) {
 
 }  // namespace
 
+void PointReader::skip(uint64_t n) {
+  // Bounded scratch: 4096 points (~200 KiB), whatever n is.
+  std::vector<Point> scratch(static_cast<size_t>(std::min<uint64_t>(n, 4096)));
+  while (n > 0) {
+    const size_t got = read(scratch.data(), static_cast<size_t>(std::min<uint64_t>(n, scratch.size())));
+    if (got == 0) return;
+    n -= got;
+  }
+}
+
 std::string format_from_extension(const std::string& path) {
   const size_t slash = path.find_last_of('/');
   const size_t dot = path.find_last_of('.');

@@ -62,6 +62,9 @@ class WriterBase : public PointWriter {
     }
   }
 
+  std::string checkpoint() override { throw Error("checkpoint: not implemented yet"); }
+  void abandon() override { throw Error("abandon: not implemented yet"); }
+
  protected:
   virtual void encode(const Point* points, size_t n) = 0;
   virtual void finish() {}

@@ -398,14 +398,15 @@ struct PatchRecordWriter::Impl {
   uint64_t count = 0;
   bool committed = false;
 
-  Impl(std::string p, uint64_t id) : path(std::move(p)), file_id(id), file(path) {
+  Impl(std::string p, uint64_t id, std::string temp)
+      : path(std::move(p)), file_id(id), file(path, 1 << 20, std::move(temp)) {
     const uint8_t zero[kHeaderBytes] = {};
     file.write(zero, kHeaderBytes);  // the header is patched in on commit
   }
 };
 
-PatchRecordWriter::PatchRecordWriter(std::string path, uint64_t file_id)
-    : impl_(std::make_unique<Impl>(std::move(path), file_id)) {}
+PatchRecordWriter::PatchRecordWriter(std::string path, uint64_t file_id, std::string temp_path)
+    : impl_(std::make_unique<Impl>(std::move(path), file_id, std::move(temp_path))) {}
 
 PatchRecordWriter::~PatchRecordWriter() = default;
 

@@ -8,6 +8,11 @@
 // Outputs appear atomically: AtomicFile writes "<final>.tmp.<pid>", and commit() fsyncs it,
 // renames it to its final name and fsyncs the directory. A destroyed, uncommitted AtomicFile
 // removes its temporary, so no half-written file is ever left under a final name.
+//
+// Resumable outputs: a job passes a fixed temporary name, calls checkpoint() at each unit
+// boundary (flush + fsync; returns the durable length it journals), and after a kill a new
+// process calls AtomicFile::reopen(final, temp, durable_length) to cut off whatever the killed
+// process wrote after its last checkpoint and append from there.
 #pragma once
 
 #include <cerrno>
@@ -21,11 +26,12 @@
 namespace specstream::fileio {
 
 // ---- fault injection -------------------------------------------------------------------
-enum class Op { Open, Read, Write, Fsync, Rename };
+enum class Op { Open, Read, Write, Fsync, Rename, Truncate };
 
 // Arm a fault: the nth call (1-based, counted from now) of `op` fails with `err`; if
 // `persistent`, every later call fails too. Also armed from the environment variable
-// SPECSTREAM_FAULT="write:3:ENOSPC[:persistent]" (op names: open read write fsync rename;
+// SPECSTREAM_FAULT="write:3:ENOSPC[:persistent]" (op names: open read write fsync rename
+// truncate;
 // errno names ENOSPC EIO EDQUOT EACCES, or a number) so end-to-end tests can arm a child.
 void arm_fault(Op op, uint64_t nth, int err = EIO, bool persistent = false);
 void disarm_faults();
@@ -40,6 +46,8 @@ void write_all(int fd, const void* src, size_t n, const std::string& path);
 void pwrite_all(int fd, const void* src, size_t n, uint64_t offset, const std::string& path);
 void pread_all(int fd, void* dst, size_t n, uint64_t offset, const std::string& path);
 void fsync_fd(int fd, const std::string& path);
+// ftruncate(2), retried on EINTR, fault-injectable as Op::Truncate.
+void truncate_fd(int fd, uint64_t size, const std::string& path);
 void fsync_dir(const std::string& dir);
 void rename_file(const std::string& from, const std::string& to);
 uint64_t file_size(const std::string& path);
@@ -49,8 +57,18 @@ void make_dirs(const std::string& dir);
 // ---- atomic output file ------------------------------------------------------------------
 class AtomicFile {
  public:
-  explicit AtomicFile(std::string final_path, size_t buffer_bytes = 1 << 20);
-  ~AtomicFile();  // removes the temporary unless committed
+  // `temp_path` empty: "<final>.tmp.<pid>". A resumable job passes a fixed name so that a
+  // later process finds the temporary again (AtomicFile::reopen). An existing file there is
+  // truncated (a fresh start).
+  explicit AtomicFile(std::string final_path, size_t buffer_bytes = 1 << 20,
+                      std::string temp_path = "");
+  ~AtomicFile();  // removes the temporary unless committed or abandoned
+
+  // Opens the temporary `temp_path` a previous (killed) writer left, checks it holds at least
+  // `size` bytes (FormatError naming the file otherwise), truncates it to `size` (dropping
+  // whatever was written after the checkpoint) and appends from there.
+  static std::unique_ptr<AtomicFile> reopen(std::string final_path, std::string temp_path,
+                                            uint64_t size, size_t buffer_bytes = 1 << 20);
   AtomicFile(const AtomicFile&) = delete;
   AtomicFile& operator=(const AtomicFile&) = delete;
 
@@ -59,6 +77,12 @@ class AtomicFile {
   void pwrite(const void* data, size_t n, uint64_t offset);
   uint64_t size() const { return size_; }
   void commit();  // flush, fsync, rename to the final name, fsync the directory
+  // Flushes the buffer and fsyncs the temporary; returns its size, the durable length a job
+  // journals and later passes to reopen().
+  uint64_t checkpoint();
+  // Closes the file and forgets the temporary WITHOUT removing it: what a killed process
+  // leaves behind (tests use it to simulate a kill). Buffered bytes are discarded.
+  void abandon();
   bool committed() const { return committed_; }
   const std::string& final_path() const { return final_path_; }
   const std::string& temp_path() const { return temp_path_; }
@@ -71,6 +95,7 @@ class AtomicFile {
   size_t buffered_ = 0;
   uint64_t size_ = 0;
   bool committed_ = false;
+  bool abandoned_ = false;
 };
 
 // ---- byte sources for readers ------------------------------------------------------------

@@ -47,6 +47,11 @@ class PointReader {
   virtual size_t read(Point* out, size_t max) = 0;
   // Points skipped so far because of non-finite positions or unusable normals.
   virtual uint64_t dropped_points() const = 0;
+  // Skips the next n points as read() would return them (so dropped invalid points are not
+  // counted in n), e.g. to continue an import after a resume. Stops early at end of input.
+  // Default: reads into a bounded scratch buffer and discards; binary formats whose point
+  // offsets are computable may seek instead.
+  virtual void skip(uint64_t n);
 };
 
 std::unique_ptr<PointReader> open_point_reader(const std::string& path,
@@ -64,6 +69,9 @@ struct WriteOptions {
   bool ascii = false;       // PLY: ascii instead of binary little-endian
   uint32_t attributes = 0;  // which optional fields to write (normals, colour, intensity)
   std::vector<std::string> comments;  // written as PLY `comment` lines / `#` lines in XYZ
+  // Temporary name the file (or, for a .store, directory) is written under before commit();
+  // empty = the default "<path>.tmp.<pid>". A resumable job passes a fixed name.
+  std::string temp_path;
 };
 
 class PointWriter {
@@ -73,12 +81,29 @@ class PointWriter {
   // Finishes the file and renames it into place. Throws if the number of points written
   // differs from the count announced at creation (when one was given).
   virtual void commit() = 0;
+  // Makes everything written so far durable (flush + fsync) and returns the writer's state as
+  // an opaque, self-checksummed blob for resume_point_writer(). Throws Error for a writer that
+  // cannot resume (PLY without a known count spools its body).
+  virtual std::string checkpoint() = 0;
+  // Closes the output and leaves its temporary in place, as a killed process would (tests).
+  virtual void abandon() = 0;
 };
 
 // `count`: the number of points that will be written, if known (PLY needs it in its header;
 // without it the PLY writer spools the body to a temporary file first).
+// A path ending in ".store" writes a point store (store::StoreWriter, default options).
 std::unique_ptr<PointWriter> create_point_writer(const std::string& path,
                                                  const WriteOptions& options,
                                                  std::optional<uint64_t> count = std::nullopt);
+
+// Continues a writer from a checkpoint() blob taken by a writer created with the same path,
+// options (including temp_path) and count, in this or an earlier (killed) process. What was
+// written after the checkpoint is cut off; writing the rest and commit() gives a file
+// byte-identical to an uninterrupted write. Throws FormatError for a damaged blob or
+// temporary, Error for a writer that cannot resume.
+std::unique_ptr<PointWriter> resume_point_writer(const std::string& path,
+                                                 const WriteOptions& options,
+                                                 std::optional<uint64_t> count,
+                                                 const std::string& state);
 
 }  // namespace specstream::io

@@ -76,7 +76,8 @@ bool identical(const PatchRecord& a, const PatchRecord& b);
 // Same records + same file_id => byte-identical file.
 class PatchRecordWriter {
  public:
-  explicit PatchRecordWriter(std::string path, uint64_t file_id = 0);
+  // `temp_path` empty: "<path>.tmp.<pid>"; a resumable job passes a fixed temporary name.
+  explicit PatchRecordWriter(std::string path, uint64_t file_id = 0, std::string temp_path = "");
   ~PatchRecordWriter();
   PatchRecordWriter(const PatchRecordWriter&) = delete;
   PatchRecordWriter& operator=(const PatchRecordWriter&) = delete;
@@ -87,7 +88,22 @@ class PatchRecordWriter {
   uint64_t bytes_written() const;  // header + records so far (the index comes on commit)
   const std::string& path() const;
 
+  // ---- resumable writing (crash safety) ----
+  // Flushes and fsyncs the temporary file and returns the writer's state as an opaque,
+  // self-checksummed blob: file id, durable length, the index entries so far and the count.
+  std::string checkpoint();
+  // Continues from a checkpoint blob: validates it (FormatError "patch record writer
+  // checkpoint: ..."), reopens `temp_path`, requires it to hold at least the durable length
+  // and truncates it to that, re-verifies the checksum of every record up to the checkpoint
+  // by reading it (FormatError naming the file, record id and byte offset). Appending the
+  // remaining records and commit() gives a file byte-identical to one written in one go.
+  static std::unique_ptr<PatchRecordWriter> resume(std::string path, const std::string& state,
+                                                   std::string temp_path);
+  // Closes the temporary and leaves it in place, as a killed process would (for tests).
+  void abandon();
+
  private:
+  PatchRecordWriter();
   struct Impl;
   std::unique_ptr<Impl> impl_;
 };

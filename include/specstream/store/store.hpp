@@ -72,6 +72,9 @@ struct WriterOptions {
   bool replace_existing = false;
   // Chunks compressed per parallel batch; 0 = 2 x the TBB concurrency. Never changes bytes.
   uint32_t batch_chunks = 0;
+  // Temporary directory the store is written into; empty = "<dir>.tmp.<pid>". A resumable
+  // job passes a fixed name so a later process finds it again (StoreWriter::resume).
+  std::string temp_dir;
 };
 
 struct WriteSummary {
@@ -101,7 +104,30 @@ class StoreWriter {
   const std::string& dir() const;
   const std::string& temp_dir() const;
 
+  // ---- resumable writing (crash safety) ----
+  // Waits until every full chunk appended so far is compressed and written, fsyncs
+  // points.bin and returns the writer's whole state as an opaque, self-checksummed blob: the
+  // options that affect bytes, the attributes, the store id (or that it is not fixed yet),
+  // the chunk directory so far, the durable size of points.bin, the count and the raw points
+  // of the not-yet-full chunk. Cost: O(chunk directory + one chunk); nothing is reread. A job
+  // stores the blob (fsynced) and may later pass it to resume() in another process.
+  std::string checkpoint();
+  // Continues a writer from a checkpoint blob: validates it (FormatError "store writer
+  // checkpoint: ..." if damaged or of another version), reopens options.temp_dir (the same
+  // temp_dir the checkpointed writer used), requires points.bin to hold at least the durable
+  // size and truncates it to that, re-verifies the checksum of every chunk written up to the
+  // checkpoint by reading its compressed bytes (FormatError naming the file, chunk and byte
+  // offset), then continues. Appending the rest and commit() gives a store byte-identical to
+  // one written in one go. `options` must match the checkpointed writer's byte-affecting
+  // options (chunk_points, shuffle, store_id); batch_chunks and replace_existing may differ.
+  static std::unique_ptr<StoreWriter> resume(std::string dir, const std::string& state,
+                                             const WriterOptions& options);
+  // Stops background work and leaves the temporary directory in place, as a killed process
+  // would (tests use it to simulate a kill). The writer is unusable afterwards.
+  void abandon();
+
  private:
+  StoreWriter();
   struct Impl;
   std::unique_ptr<Impl> impl_;
 };
