@@ -11,6 +11,7 @@
 #include <filesystem>
 #include <mutex>
 
+#include "specstream/core/checksum.hpp"
 #include "specstream/core/error.hpp"
 
 namespace specstream::fileio {
@@ -18,10 +19,11 @@ namespace {
 
 struct FaultState {
   std::mutex mutex;
-  std::array<uint64_t, 5> counts{};
-  std::array<uint64_t, 5> nth{};  // 0 = not armed
-  std::array<int, 5> err{};
-  std::array<bool, 5> persistent{};
+  static constexpr int kOps = 6;
+  std::array<uint64_t, kOps> counts{};
+  std::array<uint64_t, kOps> nth{};  // 0 = not armed
+  std::array<int, kOps> err{};
+  std::array<bool, kOps> persistent{};
   bool env_loaded = false;
 };
 
@@ -54,8 +56,8 @@ void load_env_locked(FaultState& s) {
     }
   }
   if (parts.size() < 2) return;
-  static const char* names[] = {"open", "read", "write", "fsync", "rename"};
-  for (int k = 0; k < 5; ++k) {
+  static const char* names[] = {"open", "read", "write", "fsync", "rename", "truncate"};
+  for (int k = 0; k < FaultState::kOps; ++k) {
     if (parts[0] == names[k]) {
       s.nth[k] = std::strtoull(parts[1].c_str(), nullptr, 10);
       s.err[k] = parts.size() > 2 ? parse_errno(parts[2]) : EIO;
@@ -231,6 +233,15 @@ void fsync_fd(int fd, const std::string& path) {
   if (::fsync(fd) != 0) throw IoError("fsync", path, errno);
 }
 
+void truncate_fd(int fd, uint64_t size, const std::string& path) {
+  if (int e = fault_check(Op::Truncate)) throw IoError("truncate", path, e);
+  int rc;
+  do {
+    rc = ::ftruncate(fd, static_cast<off_t>(size));
+  } while (rc != 0 && errno == EINTR);
+  if (rc != 0) throw IoError("truncate", path, errno);
+}
+
 void fsync_dir(const std::string& dir) {
   int fd = ::open(dir.empty() ? "." : dir.c_str(), O_RDONLY | O_DIRECTORY | O_CLOEXEC);
   if (fd < 0) throw IoError("open directory", dir, errno);
@@ -270,7 +281,54 @@ AtomicFile::AtomicFile(std::string final_path, size_t buffer_bytes, std::string 
 
 AtomicFile::~AtomicFile() {
   if (fd_ >= 0) ::close(fd_);
-  if (!committed_) ::unlink(temp_path_.c_str());
+  if (!committed_ && !abandoned_) ::unlink(temp_path_.c_str());
+}
+
+std::unique_ptr<AtomicFile> AtomicFile::reopen(std::string final_path, std::string temp_path,
+                                               uint64_t size, size_t buffer_bytes) {
+  // Built through the private path of the constructor's members: no file is created here.
+  std::unique_ptr<AtomicFile> f(new AtomicFile());
+  f->final_path_ = std::move(final_path);
+  f->temp_path_ = std::move(temp_path);
+  f->buffer_.resize(buffer_bytes);
+  // Until the size checks pass, a failure must not delete the other process's temporary.
+  f->abandoned_ = true;
+  const std::string& tp = f->temp_path_;
+  if (int e = fault_check(Op::Open)) throw IoError("open", tp, e);
+  do {
+    f->fd_ = ::open(tp.c_str(), O_WRONLY | O_CLOEXEC);
+  } while (f->fd_ < 0 && errno == EINTR);
+  if (f->fd_ < 0) throw IoError("open (to resume)", tp, errno);
+  struct stat st{};
+  if (::fstat(f->fd_, &st) != 0) throw IoError("stat", tp, errno);
+  if (!S_ISREG(st.st_mode))
+    throw FormatError::in_file(tp, "cannot resume: the temporary is not a regular file");
+  const uint64_t have = static_cast<uint64_t>(st.st_size);
+  if (have < size)
+    throw FormatError::in_file(tp, "cannot resume: the temporary holds " + std::to_string(have) +
+                                       " bytes but the checkpoint recorded " +
+                                       std::to_string(size) + " durable bytes (truncated?)");
+  if (have > size) truncate_fd(f->fd_, size, tp);
+  if (::lseek(f->fd_, static_cast<off_t>(size), SEEK_SET) < 0) throw IoError("seek", tp, errno);
+  f->size_ = size;
+  f->abandoned_ = false;
+  return f;
+}
+
+uint64_t AtomicFile::checkpoint() {
+  if (committed_ || abandoned_ || fd_ < 0)
+    throw Error("cannot checkpoint '" + temp_path_ + "': the file is already closed");
+  flush();
+  fsync_fd(fd_, temp_path_);
+  return size_;
+}
+
+void AtomicFile::abandon() {
+  if (committed_) return;
+  abandoned_ = true;
+  buffered_ = 0;
+  if (fd_ >= 0) ::close(fd_);
+  fd_ = -1;
 }
 
 void AtomicFile::flush() {
@@ -302,6 +360,7 @@ void AtomicFile::pwrite(const void* data, size_t n, uint64_t offset) {
 
 void AtomicFile::commit() {
   if (committed_) return;
+  if (abandoned_) throw Error("cannot commit '" + temp_path_ + "': the file was abandoned");
   flush();
   fsync_fd(fd_, temp_path_);
   if (::close(fd_) != 0) {
@@ -313,6 +372,56 @@ void AtomicFile::commit() {
   committed_ = true;
   std::string dir = std::filesystem::path(final_path_).parent_path().string();
   fsync_dir(dir.empty() ? "." : dir);
+}
+
+std::string StateOut::seal(const char* kind, uint32_t version) const {
+  std::string out(kind, 8);
+  out.append(reinterpret_cast<const char*>(&version), 4);
+  out += buf_;
+  const uint64_t sum = xxh64(out.data(), out.size(), 0x5354415445ull);  // "STATE"
+  out.append(reinterpret_cast<const char*>(&sum), 8);
+  return out;
+}
+
+StateIn::StateIn(const std::string& blob, const char* kind, uint32_t version, std::string what)
+    : blob_(blob), what_(std::move(what)) {
+  if (blob.size() < 20)
+    fail("the state is " + std::to_string(blob.size()) + " bytes, too short to be a checkpoint");
+  if (std::memcmp(blob.data(), kind, 8) != 0)
+    fail("not a checkpoint of this kind of writer (tag mismatch)");
+  uint64_t sum;
+  std::memcpy(&sum, blob.data() + blob.size() - 8, 8);
+  if (xxh64(blob.data(), blob.size() - 8, 0x5354415445ull) != sum)
+    fail("checksum mismatch: the state is damaged or truncated");
+  uint32_t v;
+  std::memcpy(&v, blob.data() + 8, 4);
+  if (v != version)
+    fail("version " + std::to_string(v) + " is not supported (expected " +
+         std::to_string(version) + ")");
+  pos_ = 12;
+  end_ = blob.size() - 8;
+}
+
+void StateIn::bytes(void* p, size_t n) {
+  if (n > end_ - pos_) fail("the state ends early");
+  std::memcpy(p, blob_.data() + pos_, n);
+  pos_ += n;
+}
+
+std::string StateIn::str() {
+  const uint64_t n = get<uint64_t>();
+  if (n > end_ - pos_) fail("the state ends early");
+  std::string s = blob_.substr(pos_, size_t(n));
+  pos_ += size_t(n);
+  return s;
+}
+
+void StateIn::done() const {
+  if (pos_ != end_) fail(std::to_string(end_ - pos_) + " unexpected bytes at the end of the state");
+}
+
+void StateIn::fail(const std::string& msg) const {
+  throw FormatError(what_ + " checkpoint: " + msg);
 }
 
 std::unique_ptr<ByteSource> open_file_source(const std::string& path) {

@@ -1,4 +1,4 @@
 specstream_add_module(io
   SOURCES point_stream.cpp ply_reader.cpp text_readers.cpp writers.cpp
-          las_reader.cpp las_writer.cpp ptx_reader.cpp
-  DEPENDS core)
+          las_reader.cpp las_writer.cpp ptx_reader.cpp store_writer.cpp
+  DEPENDS core store)

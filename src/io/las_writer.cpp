@@ -2,10 +2,12 @@
 //
 // LAS stores integer coordinates with a scale and an offset fixed in the header, and both are
 // chosen from the bounds of the data — which are known only at the end. So the writer spools
-// the points (position, intensity, colour: 32 bytes each) to an unlinked temporary file beside
-// the output (nothing is left behind if the process dies), tracks the bounds, and on commit()
-// writes the header and encodes the spool through AtomicFile. Up to kBatch points are kept in
-// memory and never touch the spool, so small files are one pass.
+// the points (position, intensity, colour: 32 bytes each) to a spool file "<temporary>.spool"
+// beside the output, tracks the bounds, and on commit() writes the header and encodes the
+// spool through AtomicFile. Up to kBatch points are kept in memory and never touch the spool,
+// so small files are one pass. The spool is removed on commit or destruction; a killed process
+// leaves it beside its temporary, which is what makes the writer resumable: a checkpoint
+// spills the points held in memory, fsyncs the spool and records the count and the bounds.
 //
 // Scale: one scale for all three axes, the smallest power of ten >= extent / 2e9 and at least
 // 1e-9 (extent = the largest side of the bounding box), so every coordinate fits an int32 and
@@ -13,12 +15,14 @@
 // as v * 257 (so v >> 8 gives v back); intensity is rounded and clamped to 0..65535. The file
 // carries no timestamp (creation day and year are 0), so equal inputs give equal bytes.
 #include <fcntl.h>
+#include <sys/stat.h>
 #include <unistd.h>
 
 #include <cmath>
 #include <cstring>
 
 #include "io/readers.hpp"
+#include "specstream/core/checksum.hpp"
 #include "specstream/core/error.hpp"
 
 namespace specstream::io::detail {
@@ -44,16 +48,53 @@ char* put(char* p, T v) {
 
 class LasWriter final : public PointWriter {
  public:
-  LasWriter(const std::string& path, const WriteOptions& options, std::optional<uint64_t> count)
-      : file_(path), count_(count), colour_(options.attributes & kAttrColor),
-        intensity_(options.attributes & kAttrIntensity) {
+  LasWriter(const std::string& path, const WriteOptions& options, std::optional<uint64_t> count,
+            const std::string* state)
+      : file_(path, size_t(1) << 20, options.temp_path), count_(count),
+        colour_(options.attributes & kAttrColor), intensity_(options.attributes & kAttrIntensity) {
     if (count && *count > UINT32_MAX)
       throw Error("cannot write '" + path + "': a LAS 1.2 file holds at most 4294967295 points");
     memory_.reserve(count ? std::min<uint64_t>(*count, kBatch) : 1024);
+    spool_name_ = file_.temp_path() + ".spool";
+    if (state) {
+      try {
+        resume(*state);
+      } catch (...) {
+        if (spool_fd_ >= 0) ::close(spool_fd_);
+        throw;
+      }
+    }
   }
 
   ~LasWriter() override {
     if (spool_fd_ >= 0) ::close(spool_fd_);
+    if (spool_named_ && !abandoned_) ::unlink(spool_name_.c_str());
+  }
+
+  std::string checkpoint() override {
+    const std::string& path = file_.final_path();
+    if (failed_) throw Error("cannot checkpoint '" + path + "': an earlier write failed");
+    try {
+      if (!memory_.empty()) spill();
+      if (spool_fd_ >= 0) fileio::fsync_fd(spool_fd_, spool_name_);
+      fileio::StateOut o;
+      o.put<uint64_t>(fingerprint());
+      o.put<uint64_t>(written_);
+      for (int a = 0; a < 3; ++a) o.put(lo_[a]);
+      for (int a = 0; a < 3; ++a) o.put(hi_[a]);
+      return o.seal(kStateTag, kStateVersion);
+    } catch (...) {
+      failed_ = true;
+      throw;
+    }
+  }
+
+  void abandon() override {
+    failed_ = true;
+    abandoned_ = true;
+    if (spool_fd_ >= 0) ::close(spool_fd_);
+    spool_fd_ = -1;
+    file_.abandon();
   }
 
   void write(const Point* points, size_t n) override {
@@ -108,25 +149,63 @@ class LasWriter final : public PointWriter {
       }
       encode(memory_.data(), memory_.size(), out.data());
       file_.commit();
+      if (spool_named_) ::unlink(spool_name_.c_str());
+      spool_named_ = false;
     } catch (...) {
       failed_ = true;
       throw;
     }
   }
 
-  std::string checkpoint() override { throw Error("checkpoint: not implemented yet"); }
-  void abandon() override { throw Error("abandon: not implemented yet"); }
-
  private:
   size_t record_length() const { return colour_ ? 26 : 20; }
 
+  static constexpr const char* kStateTag = "SSLASCK1";
+  static constexpr uint32_t kStateVersion = 1;
+
+  uint64_t fingerprint() const {
+    const std::string desc = std::string("las") + char('0' + colour_) + char('0' + intensity_) +
+                             (count_ ? std::to_string(*count_) : std::string("-"));
+    return xxh64(desc.data(), desc.size(), 0);
+  }
+
+  void resume(const std::string& state) {
+    fileio::StateIn in(state, kStateTag, kStateVersion, "point writer '" + file_.final_path() + "'");
+    if (in.get<uint64_t>() != fingerprint())
+      in.fail("it was taken by a writer with another format, options or point count");
+    written_ = in.get<uint64_t>();
+    for (int a = 0; a < 3; ++a) lo_[a] = in.get<double>();
+    for (int a = 0; a < 3; ++a) hi_[a] = in.get<double>();
+    in.done();
+    if ((count_ && written_ > *count_) || written_ > UINT32_MAX)
+      in.fail("more points written than announced");
+    spooled_ = written_;
+    if (written_ == 0) return;
+    do {
+      spool_fd_ = ::open(spool_name_.c_str(), O_RDWR | O_CLOEXEC);
+    } while (spool_fd_ < 0 && errno == EINTR);
+    if (spool_fd_ < 0) throw IoError("open (to resume)", spool_name_, errno);
+    spool_named_ = true;
+    abandoned_ = true;  // until validated, a failure must not remove the spool
+    struct stat st{};
+    if (::fstat(spool_fd_, &st) != 0) throw IoError("stat", spool_name_, errno);
+    const uint64_t need = spooled_ * kSpoolRecord;
+    if (uint64_t(st.st_size) < need)
+      throw FormatError::in_file(spool_name_, "cannot resume: the spool holds " +
+                                                  std::to_string(st.st_size) + " bytes but the "
+                                                  "checkpoint recorded " + std::to_string(need));
+    if (uint64_t(st.st_size) > need) fileio::truncate_fd(spool_fd_, need, spool_name_);
+    if (::lseek(spool_fd_, off_t(need), SEEK_SET) < 0) throw IoError("seek", spool_name_, errno);
+    abandoned_ = false;
+  }
+
   void spill() {
     if (spool_fd_ < 0) {
-      // Unlinked at once: the spool lives only as long as the descriptor.
-      spool_name_ = file_.final_path() + ".spool." + std::to_string(::getpid());
-      spool_fd_ = ::open(spool_name_.c_str(), O_RDWR | O_CREAT | O_EXCL | O_CLOEXEC, 0600);
+      do {
+        spool_fd_ = ::open(spool_name_.c_str(), O_RDWR | O_CREAT | O_TRUNC | O_CLOEXEC, 0600);
+      } while (spool_fd_ < 0 && errno == EINTR);
       if (spool_fd_ < 0) throw IoError("create", spool_name_, errno);
-      ::unlink(spool_name_.c_str());
+      spool_named_ = true;
     }
     fileio::write_all(spool_fd_, memory_.data(), memory_.size() * kSpoolRecord, spool_name_);
     spooled_ += memory_.size();
@@ -202,6 +281,8 @@ class LasWriter final : public PointWriter {
   std::vector<SpoolPoint> memory_;
   int spool_fd_ = -1;
   std::string spool_name_;
+  bool spool_named_ = false;  // the spool exists under spool_name_ (ours to remove)
+  bool abandoned_ = false;
   double lo_[3] = {HUGE_VAL, HUGE_VAL, HUGE_VAL}, hi_[3] = {-HUGE_VAL, -HUGE_VAL, -HUGE_VAL};
   double scale_ = 1e-9;
 };
@@ -209,8 +290,9 @@ class LasWriter final : public PointWriter {
 }  // namespace
 
 std::unique_ptr<PointWriter> make_las_writer(const std::string& path, const WriteOptions& options,
-                                             std::optional<uint64_t> count) {
-  return std::make_unique<LasWriter>(path, options, count);
+                                             std::optional<uint64_t> count,
+                                             const std::string* state) {
+  return std::make_unique<LasWriter>(path, options, count, state);
 }
 
 }  // namespace specstream::io::detail

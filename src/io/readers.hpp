@@ -23,9 +23,17 @@ std::unique_ptr<PointReader> make_las_reader(std::unique_ptr<InputBuffer> in,
 // Leica PTX, ascii, any number of scans; the reader is also an io::ScanSource (ptx_reader.cpp).
 std::unique_ptr<PointReader> make_ptx_reader(std::unique_ptr<InputBuffer> in,
                                              const ReadOptions& options);
-// LAS 1.2 writer, point data format 2 (colour) or 0 (las_writer.cpp).
+// LAS 1.2 writer, point data format 2 (colour) or 0 (las_writer.cpp). `state`: a checkpoint
+// to resume from, or nullptr for a fresh file (the same for every writer below).
 std::unique_ptr<PointWriter> make_las_writer(const std::string& path, const WriteOptions& options,
-                                             std::optional<uint64_t> count);
+                                             std::optional<uint64_t> count,
+                                             const std::string* state);
+// A point store as an output (store_writer.cpp): a path whose name ends in ".store".
+bool is_store_path(const std::string& path);
+std::unique_ptr<PointWriter> make_store_writer(const std::string& path,
+                                               const WriteOptions& options,
+                                               std::optional<uint64_t> count,
+                                               const std::string* state);
 
 enum class Invalid { None, Position, Normal };
 

@@ -5,10 +5,17 @@
 // followed by 20 characters: the digits, right-padded with spaces) that commit() patches in
 // place with AtomicFile::pwrite. One pass over the data, no spool file; readers accept the
 // trailing spaces as whitespace.
+//
+// Resumable: the body is appended in order and only the header count (unknown-count PLY) is
+// patched at the end, so a checkpoint is just the durable length and the count written; a
+// resumed writer cuts the temporary back to that length and appends the rest.
+#include <unistd.h>
+
 #include <charconv>
 #include <cstring>
 
 #include "io/readers.hpp"
+#include "specstream/core/checksum.hpp"
 #include "specstream/core/error.hpp"
 
 namespace specstream::io {
@@ -29,15 +36,18 @@ inline char* put_number(char* p, T v) {
   return std::to_chars(p, p + 32, v).ptr;  // shortest round-trip form
 }
 
+// Shared by the PLY and text writers: the count check, the failure latch, and checkpoints.
+// A checkpoint is the durable length of the temporary plus the number of points written; a
+// fingerprint of the format, the options and the header binds it to the writer it came from.
 class WriterBase : public PointWriter {
  public:
-  WriterBase(const std::string& path, std::optional<uint64_t> count)
-      : file_(path), count_(count) {}
+  WriterBase(const std::string& path, const WriteOptions& options, std::optional<uint64_t> count)
+      : path_(path), temp_path_(options.temp_path), count_(count) {}
 
   void write(const Point* points, size_t n) override {
-    if (failed_) throw Error("cannot write '" + file_.final_path() + "': an earlier write failed");
+    if (failed_) throw Error("cannot write '" + path_ + "': an earlier write failed");
     if (count_ && written_ + n > *count_)
-      throw Error("cannot write '" + file_.final_path() + "': more points than the " +
+      throw Error("cannot write '" + path_ + "': more points than the " +
                   std::to_string(*count_) + " announced");
     try {
       encode(points, n);
@@ -49,37 +59,87 @@ class WriterBase : public PointWriter {
   }
 
   void commit() override {
-    if (failed_) throw Error("cannot commit '" + file_.final_path() + "': an earlier write failed");
+    if (failed_) throw Error("cannot commit '" + path_ + "': an earlier write failed");
     if (count_ && written_ != *count_)
-      throw Error("cannot commit '" + file_.final_path() + "': " + std::to_string(written_) +
+      throw Error("cannot commit '" + path_ + "': " + std::to_string(written_) +
                   " points were written but " + std::to_string(*count_) + " were announced");
     try {
       finish();
-      file_.commit();
+      file_->commit();
     } catch (...) {
       failed_ = true;
       throw;
     }
   }
 
-  std::string checkpoint() override { throw Error("checkpoint: not implemented yet"); }
-  void abandon() override { throw Error("abandon: not implemented yet"); }
+  std::string checkpoint() override {
+    if (failed_) throw Error("cannot checkpoint '" + path_ + "': an earlier write failed");
+    try {
+      const uint64_t durable = file_->checkpoint();
+      fileio::StateOut o;
+      o.put<uint64_t>(fingerprint_);
+      o.put<uint64_t>(written_);
+      o.put<uint64_t>(durable);
+      return o.seal(kStateTag, kStateVersion);
+    } catch (...) {
+      failed_ = true;  // a failed fsync is final
+      throw;
+    }
+  }
+
+  void abandon() override {
+    failed_ = true;
+    file_->abandon();
+  }
 
  protected:
+  static constexpr const char* kStateTag = "SSIOWCK1";
+  static constexpr uint32_t kStateVersion = 1;
+
+  // Called by the derived constructor once it knows its header: a fresh file gets the header,
+  // a resumed one (state != nullptr) is reopened at its durable length.
+  void start(const std::string& kind, const std::string& header, const std::string* state) {
+    std::string desc = kind;
+    desc += '\0';
+    desc += count_ ? std::to_string(*count_) : std::string("-");
+    desc += '\0';
+    desc += header;
+    fingerprint_ = xxh64(desc.data(), desc.size(), 0);
+    if (!state) {
+      file_ = std::make_unique<fileio::AtomicFile>(path_, size_t(1) << 20, temp_path_);
+      if (!header.empty()) file_->write(header.data(), header.size());
+      return;
+    }
+    fileio::StateIn in(*state, kStateTag, kStateVersion, "point writer '" + path_ + "'");
+    if (in.get<uint64_t>() != fingerprint_)
+      in.fail("it was taken by a writer with another format, options or point count");
+    written_ = in.get<uint64_t>();
+    const uint64_t durable = in.get<uint64_t>();
+    in.done();
+    if (count_ && written_ > *count_) in.fail("more points written than announced");
+    if (durable < header.size()) in.fail("durable length is shorter than the header");
+    const std::string temp =
+        temp_path_.empty() ? path_ + ".tmp." + std::to_string(::getpid()) : temp_path_;
+    file_ = fileio::AtomicFile::reopen(path_, temp, durable);
+  }
+
   virtual void encode(const Point* points, size_t n) = 0;
   virtual void finish() {}
 
-  fileio::AtomicFile file_;
+  std::string path_, temp_path_;
+  std::unique_ptr<fileio::AtomicFile> file_;
   std::optional<uint64_t> count_;
   uint64_t written_ = 0;
+  uint64_t fingerprint_ = 0;
   bool failed_ = false;
   std::vector<char> staging_;
 };
 
 class PlyWriter final : public WriterBase {
  public:
-  PlyWriter(const std::string& path, const WriteOptions& options, std::optional<uint64_t> count)
-      : WriterBase(path, count), ascii_(options.ascii), attrs_(options.attributes) {
+  PlyWriter(const std::string& path, const WriteOptions& options, std::optional<uint64_t> count,
+            const std::string* state)
+      : WriterBase(path, options, count), ascii_(options.ascii), attrs_(options.attributes) {
     std::string h = "ply\nformat ";
     h += ascii_ ? "ascii 1.0\n" : "binary_little_endian 1.0\n";
     for (const std::string& c : options.comments) h += "comment " + one_line(c) + "\n";
@@ -106,7 +166,7 @@ class PlyWriter final : public WriterBase {
       record_ += 4;
     }
     h += "end_header\n";
-    file_.write(h.data(), h.size());
+    start("ply", h, state);
     staging_.resize(ascii_ ? kBatch * 256 : kBatch * record_);
   }
 
@@ -157,7 +217,7 @@ class PlyWriter final : public WriterBase {
           }
         }
       }
-      file_.write(staging_.data(), static_cast<size_t>(p - staging_.data()));
+      file_->write(staging_.data(), static_cast<size_t>(p - staging_.data()));
       pts += k;
       n -= k;
     }
@@ -167,7 +227,7 @@ class PlyWriter final : public WriterBase {
     if (count_) return;
     std::string digits = std::to_string(written_);
     digits.resize(kCountWidth, ' ');
-    file_.pwrite(digits.data(), digits.size(), count_offset_);
+    file_->pwrite(digits.data(), digits.size(), count_offset_);
   }
 
   bool ascii_;
@@ -181,8 +241,8 @@ class PlyWriter final : public WriterBase {
 class XyzWriter final : public WriterBase {
  public:
   XyzWriter(const std::string& path, const WriteOptions& options, std::optional<uint64_t> count,
-            bool pts, char sep)
-      : WriterBase(path, count), sep_(sep) {
+            bool pts, char sep, const std::string* state)
+      : WriterBase(path, options, count), sep_(sep) {
     const uint32_t a = options.attributes;
     normals_ = a & kAttrNormal;
     colour_ = a & kAttrColor;
@@ -190,7 +250,9 @@ class XyzWriter final : public WriterBase {
     std::string h;
     if (pts && count) h += std::to_string(*count) + "\n";
     for (const std::string& c : options.comments) h += "# " + one_line(c) + "\n";
-    if (!h.empty()) file_.write(h.data(), h.size());
+    start(std::string("xyz") + sep + (pts ? "pts" : "") + char('0' + normals_) +
+              char('0' + colour_) + char('0' + intensity_),
+          h, state);
     staging_.resize(kBatch * 256);
   }
 
@@ -221,7 +283,7 @@ class XyzWriter final : public WriterBase {
           }
         p[-1] = '\n';
       }
-      file_.write(staging_.data(), static_cast<size_t>(p - staging_.data()));
+      file_->write(staging_.data(), static_cast<size_t>(p - staging_.data()));
       pts += k;
       n -= k;
     }
@@ -233,18 +295,36 @@ class XyzWriter final : public WriterBase {
 
 }  // namespace
 
+namespace {
+
+std::unique_ptr<PointWriter> make_writer(const std::string& path, const WriteOptions& options,
+                                         std::optional<uint64_t> count, const std::string* state) {
+  if (detail::is_store_path(path)) return detail::make_store_writer(path, options, count, state);
+  const std::string fmt = format_from_extension(path);
+  if (fmt == "ply") return std::make_unique<PlyWriter>(path, options, count, state);
+  if (fmt == "xyz" || fmt == "txt")
+    return std::make_unique<XyzWriter>(path, options, count, false, ' ', state);
+  if (fmt == "pts") return std::make_unique<XyzWriter>(path, options, count, true, ' ', state);
+  if (fmt == "csv") return std::make_unique<XyzWriter>(path, options, count, false, ',', state);
+  if (fmt == "las") return detail::make_las_writer(path, options, count, state);
+  throw UsageError("cannot write '" + path +
+                   "': unknown output format; expected a .ply, .xyz, .pts, .txt, .csv, .las "
+                   "or .store name");
+}
+
+}  // namespace
+
 std::unique_ptr<PointWriter> create_point_writer(const std::string& path,
                                                  const WriteOptions& options,
                                                  std::optional<uint64_t> count) {
-  const std::string fmt = format_from_extension(path);
-  if (fmt == "ply") return std::make_unique<PlyWriter>(path, options, count);
-  if (fmt == "xyz" || fmt == "txt") return std::make_unique<XyzWriter>(path, options, count, false, ' ');
-  if (fmt == "pts") return std::make_unique<XyzWriter>(path, options, count, true, ' ');
-  if (fmt == "csv") return std::make_unique<XyzWriter>(path, options, count, false, ',');
-  if (fmt == "las") return detail::make_las_writer(path, options, count);
-  throw UsageError("cannot write '" + path +
-                   "': unknown output format; expected a .ply, .xyz, .pts, .txt, .csv or .las "
-                   "name");
+  return make_writer(path, options, count, nullptr);
+}
+
+std::unique_ptr<PointWriter> resume_point_writer(const std::string& path,
+                                                 const WriteOptions& options,
+                                                 std::optional<uint64_t> count,
+                                                 const std::string& state) {
+  return make_writer(path, options, count, &state);
 }
 
 }  // namespace specstream::io

@@ -392,27 +392,36 @@ bool identical(const PatchRecord& a, const PatchRecord& b) {
 struct PatchRecordWriter::Impl {
   std::string path;
   uint64_t file_id = 0;
-  fileio::AtomicFile file;
+  std::unique_ptr<fileio::AtomicFile> file;
   std::vector<uint8_t> index;  // kEntryBytes per record, serialised
   std::vector<uint8_t> raw, compressed;
   uint64_t count = 0;
   bool committed = false;
+  bool abandoned = false;
 
-  Impl(std::string p, uint64_t id, std::string temp)
-      : path(std::move(p)), file_id(id), file(path, 1 << 20, std::move(temp)) {
-    const uint8_t zero[kHeaderBytes] = {};
-    file.write(zero, kHeaderBytes);  // the header is patched in on commit
+  void check_open(const char* what) const {
+    if (committed) throw Error("patch record writer '" + path + "': " + what + " after commit");
+    if (abandoned) throw Error("patch record writer '" + path + "': " + what + " after abandon");
   }
 };
 
+PatchRecordWriter::PatchRecordWriter() : impl_(std::make_unique<Impl>()) {}
+
 PatchRecordWriter::PatchRecordWriter(std::string path, uint64_t file_id, std::string temp_path)
-    : impl_(std::make_unique<Impl>(std::move(path), file_id, std::move(temp_path))) {}
+    : impl_(std::make_unique<Impl>()) {
+  Impl& m = *impl_;
+  m.path = std::move(path);
+  m.file_id = file_id;
+  m.file = std::make_unique<fileio::AtomicFile>(m.path, 1 << 20, std::move(temp_path));
+  const uint8_t zero[kHeaderBytes] = {};
+  m.file->write(zero, kHeaderBytes);  // the header is patched in on commit
+}
 
 PatchRecordWriter::~PatchRecordWriter() = default;
 
 void PatchRecordWriter::append(const PatchRecord& r) {
   Impl& m = *impl_;
-  if (m.committed) throw Error("patch record writer '" + m.path + "': append after commit");
+  m.check_open("append");
   if (r.id != m.count)
     throw Error("patch record writer '" + m.path + "': record id " + std::to_string(r.id) +
                 " appended where id " + std::to_string(m.count) +
@@ -426,8 +435,8 @@ void PatchRecordWriter::append(const PatchRecord& r) {
       LZ4_compress_default(reinterpret_cast<const char*>(m.raw.data()),
                            reinterpret_cast<char*>(m.compressed.data()), int(m.raw.size()), bound);
   if (c <= 0) throw Error("patch record writer '" + m.path + "': LZ4 compression failed");
-  const uint64_t offset = m.file.size();
-  m.file.write(m.compressed.data(), size_t(c));
+  const uint64_t offset = m.file->size();
+  m.file->write(m.compressed.data(), size_t(c));
   uint8_t e[kEntryBytes];
   put<uint64_t>(e, offset);
   put<uint32_t>(e + 8, uint32_t(c));
@@ -441,8 +450,9 @@ void PatchRecordWriter::append(const PatchRecord& r) {
 void PatchRecordWriter::commit() {
   Impl& m = *impl_;
   if (m.committed) return;
-  const uint64_t index_offset = m.file.size();
-  if (!m.index.empty()) m.file.write(m.index.data(), m.index.size());
+  m.check_open("commit");
+  const uint64_t index_offset = m.file->size();
+  if (!m.index.empty()) m.file->write(m.index.data(), m.index.size());
   uint8_t h[kHeaderBytes] = {};
   std::memcpy(h, kMagic, 8);
   put<uint32_t>(h + 8, kPatchRecordVersion);
@@ -454,8 +464,8 @@ void PatchRecordWriter::commit() {
   put<uint32_t>(h + 44, 0);
   put<uint64_t>(h + 48, xxh64(m.index.data(), m.index.size(), m.file_id));
   put<uint64_t>(h + 56, xxh64(h, 56, 0));
-  m.file.pwrite(h, kHeaderBytes, 0);
-  m.file.commit();
+  m.file->pwrite(h, kHeaderBytes, 0);
+  m.file->commit();
   m.committed = true;
   std::vector<uint8_t>().swap(m.raw);
   std::vector<uint8_t>().swap(m.compressed);
@@ -465,7 +475,96 @@ uint64_t PatchRecordWriter::count() const {
   return impl_->count;
 }
 uint64_t PatchRecordWriter::bytes_written() const {
-  return impl_->file.size();
+  return impl_->file->size();
+}
+
+// ---- resumable writing ---------------------------------------------------------------------
+namespace {
+constexpr const char* kStateTag = "SSPRWCK1";
+constexpr uint32_t kStateVersion = 1;
+}  // namespace
+
+std::string PatchRecordWriter::checkpoint() {
+  Impl& m = *impl_;
+  m.check_open("checkpoint");
+  const uint64_t durable = m.file->checkpoint();
+  fileio::StateOut o;
+  o.put<uint64_t>(m.file_id);
+  o.put<uint64_t>(durable);
+  o.put<uint64_t>(m.count);
+  o.bytes(m.index.data(), m.index.size());
+  return o.seal(kStateTag, kStateVersion);
+}
+
+std::unique_ptr<PatchRecordWriter> PatchRecordWriter::resume(std::string path,
+                                                             const std::string& state,
+                                                             std::string temp_path) {
+  fileio::StateIn in(state, kStateTag, kStateVersion, "patch record writer");
+  std::unique_ptr<PatchRecordWriter> w(new PatchRecordWriter());
+  Impl& m = *w->impl_;
+  m.path = std::move(path);
+  m.file_id = in.get<uint64_t>();
+  const uint64_t durable = in.get<uint64_t>();
+  m.count = in.get<uint64_t>();
+  if (m.count > std::numeric_limits<uint32_t>::max()) in.fail("record count exceeds 2^32 - 1");
+  if (in.remaining() != m.count * kEntryBytes) in.fail("index size does not match the count");
+  m.index.resize(size_t(m.count) * kEntryBytes);
+  in.bytes(m.index.data(), m.index.size());
+  in.done();
+  uint64_t expect = kHeaderBytes;
+  for (uint64_t i = 0; i < m.count; ++i) {
+    const uint8_t* e = m.index.data() + i * kEntryBytes;
+    if (get<uint64_t>(e) != expect) in.fail("record " + std::to_string(i) + " is not contiguous");
+    if (get<uint32_t>(e + 12) > kMaxRecordRawBytes)
+      in.fail("record " + std::to_string(i) + " is too large");
+    expect += get<uint32_t>(e + 8);
+  }
+  if (expect != durable) in.fail("the records do not end at the durable length");
+
+  if (temp_path.empty()) temp_path = m.path + ".tmp." + std::to_string(::getpid());
+  m.file = fileio::AtomicFile::reopen(m.path, temp_path, durable, 1 << 20);
+  // Every record before the checkpoint is read back and checked, so damage done while the
+  // job was down is found now rather than by the first reader of the finished file.
+  try {
+    const int fd = fileio::open_for_read(temp_path);
+    struct Closer {
+      int fd;
+      ~Closer() { fileio::close_fd(fd); }
+    } closer{fd};
+    for (uint64_t i = 0; i < m.count; ++i) {
+      const uint8_t* e = m.index.data() + i * kEntryBytes;
+      const uint64_t off = get<uint64_t>(e);
+      const uint32_t c = get<uint32_t>(e + 8), rs = get<uint32_t>(e + 12);
+      m.compressed.resize(c);
+      fileio::pread_all(fd, m.compressed.data(), c, off, temp_path);
+      const uint64_t stored = get<uint64_t>(e + 16),
+                     computed = xxh64(m.compressed.data(), c, record_seed(m.file_id, uint32_t(i)));
+      const std::string who = "patch record " + std::to_string(i);
+      if (stored != computed)
+        throw FormatError::at_offset(temp_path, off,
+                                     who + ": checksum mismatch (stored " + hex(stored) +
+                                         ", computed " + hex(computed) +
+                                         "): the record was damaged after it was written");
+      m.raw.resize(rs);
+      const int got = LZ4_decompress_safe(reinterpret_cast<const char*>(m.compressed.data()),
+                                          reinterpret_cast<char*>(m.raw.data()), int(c), int(rs));
+      if (got != int(rs))
+        throw FormatError::at_offset(temp_path, off,
+                                     who + ": does not decompress to its recorded " +
+                                         std::to_string(rs) + " bytes");
+    }
+  } catch (...) {
+    m.file->abandon();  // a failed resume leaves the temporary for a later attempt
+    throw;
+  }
+  return w;
+}
+
+void PatchRecordWriter::abandon() {
+  Impl& m = *impl_;
+  if (m.committed) return;
+  if (m.file) m.file->abandon();
+  m.abandoned = true;
 }
 const std::string& PatchRecordWriter::path() const {
   return impl_->path;

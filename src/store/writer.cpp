@@ -9,6 +9,7 @@
 #include <unistd.h>
 
 #include <algorithm>
+#include <cstddef>
 #include <cstring>
 #include <filesystem>
 
@@ -52,6 +53,15 @@ void check_target(const std::string& dir, bool replace) {
                 "': it is an existing directory that is not a specstream store");
 }
 
+// points.bin is written under a fixed name inside the (already unique) temporary directory,
+// so that a resumed writer in another process finds it.
+std::string points_final(const std::string& temp_dir) {
+  return (fs::path(temp_dir) / kPointsName).string();
+}
+std::string points_temp(const std::string& temp_dir) {
+  return (fs::path(temp_dir) / (std::string(kPointsName) + ".tmp")).string();
+}
+
 }  // namespace
 
 struct StoreWriter::Impl {
@@ -65,6 +75,7 @@ struct StoreWriter::Impl {
   bool in_flight = false;
   bool committed = false;
   bool failed = false;
+  bool abandoned = false;
   uint64_t appended = 0;
   // Owned by the (single) background batch task while one is in flight.
   std::vector<ChunkInfo> chunks;
@@ -123,6 +134,29 @@ struct StoreWriter::Impl {
     tasks.wait();  // rethrows the background task's exception
   }
 
+  void allocate_batches() {
+    size_t batch = options.batch_chunks;
+    if (batch == 0) batch = 2 * size_t(std::max(1, tbb::this_task_arena::max_concurrency()));
+    for (Batch& b : batches) {
+      b.slots.resize(batch);
+      for (Slot& s : b.slots) s.points.reserve(options.chunk_points);
+    }
+  }
+
+  // Compresses and writes every full chunk appended so far; the partly filled chunk (if any)
+  // stays pending, moved to the front of the next batch.
+  void drain_full() {
+    Batch& b = batches[current];
+    if (b.used > 0) {
+      const size_t partial = b.used;  // index of the partly filled slot (< slots.size())
+      submit();
+      // The task reads slots [0, used) of `b` only, so the partial slot is ours to move.
+      batches[current].slots[0].points.swap(b.slots[partial].points);
+      b.slots[partial].points.clear();
+    }
+    wait();
+  }
+
   // Hands the current batch to the background and switches to the other one.
   void submit() {
     wait();
@@ -150,21 +184,20 @@ StoreWriter::StoreWriter(std::string dir, uint32_t attributes, const WriterOptio
   m.dir = dir;
   m.attributes = attributes;
   m.options = options;
-  m.temp_dir = dir + ".tmp." + std::to_string(::getpid());
+  m.temp_dir = options.temp_dir.empty() ? dir + ".tmp." + std::to_string(::getpid())
+                                         : options.temp_dir;
+  while (m.temp_dir.size() > 1 && m.temp_dir.back() == '/') m.temp_dir.pop_back();
   std::error_code ec;
-  fs::remove_all(m.temp_dir, ec);  // a leftover of a killed process that had our pid
+  // A leftover of a killed process that had our pid, or of an earlier attempt of the job that
+  // chose to start afresh rather than resume.
+  fs::remove_all(m.temp_dir, ec);
   fileio::make_dirs(m.temp_dir);
   try {
-    m.points_file = std::make_unique<fileio::AtomicFile>(
-        (fs::path(m.temp_dir) / kPointsName).string(), size_t(4) << 20);
+    m.points_file = std::make_unique<fileio::AtomicFile>(points_final(m.temp_dir), size_t(4) << 20,
+                                                         points_temp(m.temp_dir));
     uint8_t header[format::kPointsHeaderBytes] = {};  // patched at commit
     m.points_file->write(header, sizeof header);
-    size_t batch = options.batch_chunks;
-    if (batch == 0) batch = 2 * size_t(std::max(1, tbb::this_task_arena::max_concurrency()));
-    for (Batch& b : m.batches) {
-      b.slots.resize(batch);
-      for (Slot& s : b.slots) s.points.reserve(options.chunk_points);
-    }
+    m.allocate_batches();
   } catch (...) {
     m.points_file.reset();
     fs::remove_all(m.temp_dir, ec);
@@ -172,13 +205,15 @@ StoreWriter::StoreWriter(std::string dir, uint32_t attributes, const WriterOptio
   }
 }
 
+StoreWriter::StoreWriter() : impl_(std::make_unique<Impl>()) {}
+
 StoreWriter::~StoreWriter() {
   Impl& m = *impl_;
   try {
     m.wait();
   } catch (...) {
   }
-  if (!m.committed) {
+  if (!m.committed && !m.abandoned) {
     m.points_file.reset();  // removes its temporary
     std::error_code ec;
     fs::remove_all(m.temp_dir, ec);
@@ -188,6 +223,7 @@ StoreWriter::~StoreWriter() {
 void StoreWriter::append(const Point* points, size_t n) {
   Impl& m = *impl_;
   if (m.committed) throw Error("store '" + m.dir + "': append after commit");
+  if (m.abandoned) throw Error("store '" + m.dir + "': append after abandon");
   if (m.failed) throw Error("store '" + m.dir + "': append after a failed write");
   const size_t cap = m.options.chunk_points;
   size_t i = 0;
@@ -223,6 +259,7 @@ void StoreWriter::append(const Point* points, size_t n) {
 WriteSummary StoreWriter::commit() {
   Impl& m = *impl_;
   if (m.committed) throw Error("store '" + m.dir + "' is already committed");
+  if (m.abandoned) throw Error("store '" + m.dir + "': commit after abandon");
   if (m.failed) throw Error("store '" + m.dir + "': cannot commit after a failed write");
   try {
     Batch& b = m.batches[m.current];
@@ -287,6 +324,176 @@ WriteSummary StoreWriter::commit() {
     m.failed = true;
     throw;
   }
+}
+
+// ---- resumable writing --------------------------------------------------------------------
+namespace {
+
+constexpr const char* kStateTag = "SSSTWCK1";
+constexpr uint32_t kStateVersion = 1;
+constexpr uint32_t kStateShuffle = 1u << 0;
+constexpr uint32_t kStateHaveId = 1u << 1;
+// A pending point in the state: every field of Point up to and including `flags`.
+constexpr size_t kStatePointBytes = offsetof(Point, flags) + 1;
+static_assert(kStatePointBytes == 44);
+
+void put_box(fileio::StateOut& o, const Box3& b) {
+  for (int k = 0; k < 3; ++k) o.put(b.lo[k]);
+  for (int k = 0; k < 3; ++k) o.put(b.hi[k]);
+}
+Box3 get_box(fileio::StateIn& in) {
+  Box3 b;
+  for (int k = 0; k < 3; ++k) b.lo[k] = in.get<double>();
+  for (int k = 0; k < 3; ++k) b.hi[k] = in.get<double>();
+  return b;
+}
+
+}  // namespace
+
+std::string StoreWriter::checkpoint() {
+  Impl& m = *impl_;
+  if (m.committed) throw Error("store '" + m.dir + "': checkpoint after commit");
+  if (m.abandoned) throw Error("store '" + m.dir + "': checkpoint after abandon");
+  if (m.failed) throw Error("store '" + m.dir + "': cannot checkpoint after a failed write");
+  try {
+    m.drain_full();
+    const uint64_t durable = m.points_file->checkpoint();
+    const std::vector<Point>& pending = m.batches[m.current].slots[0].points;
+    fileio::StateOut o;
+    o.put<uint32_t>(m.attributes);
+    o.put<uint32_t>(m.options.chunk_points);
+    o.put<uint32_t>((m.options.shuffle ? kStateShuffle : 0) | (m.have_id ? kStateHaveId : 0));
+    o.put<uint64_t>(m.options.store_id);
+    o.put<uint64_t>(m.store_id);
+    o.put<uint64_t>(m.appended);
+    o.put<uint64_t>(durable);
+    o.put<uint64_t>(m.raw_total);
+    o.put<uint64_t>(m.compressed_total);
+    put_box(o, m.bounds);
+    o.put<uint64_t>(m.chunks.size());
+    for (const ChunkInfo& c : m.chunks) {
+      o.put(c.offset);
+      o.put(c.compressed_size);
+      o.put(c.raw_size);
+      o.put(c.point_count);
+      for (int k = 0; k < 3; ++k) o.put(c.origin[k]);
+      put_box(o, c.bounds);
+      o.put(c.checksum);
+    }
+    o.put<uint64_t>(pending.size());
+    for (const Point& q : pending) o.bytes(&q, kStatePointBytes);
+    return o.seal(kStateTag, kStateVersion);
+  } catch (...) {
+    m.failed = true;  // a failed fsync is final: the page cache may have dropped the data
+    throw;
+  }
+}
+
+std::unique_ptr<StoreWriter> StoreWriter::resume(std::string dir, const std::string& state,
+                                                 const WriterOptions& options) {
+  if (dir.empty()) throw UsageError("the store directory name is empty");
+  while (dir.size() > 1 && dir.back() == '/') dir.pop_back();
+  fileio::StateIn in(state, kStateTag, kStateVersion, "store writer");
+  std::unique_ptr<StoreWriter> w(new StoreWriter());
+  Impl& m = *w->impl_;
+  // Leave the temporary alone until it has been validated: a failed resume must not destroy
+  // what a later, corrected attempt could still use.
+  m.abandoned = true;
+  m.dir = dir;
+  m.attributes = in.get<uint32_t>();
+  m.options = options;
+  m.options.chunk_points = in.get<uint32_t>();
+  const uint32_t flags = in.get<uint32_t>();
+  m.options.shuffle = flags & kStateShuffle;
+  m.have_id = flags & kStateHaveId;
+  m.options.store_id = in.get<uint64_t>();
+  m.store_id = in.get<uint64_t>();
+  m.appended = in.get<uint64_t>();
+  const uint64_t durable = in.get<uint64_t>();
+  m.raw_total = in.get<uint64_t>();
+  m.compressed_total = in.get<uint64_t>();
+  m.bounds = get_box(in);
+  const uint64_t nchunks = in.get<uint64_t>();
+  if (m.attributes & ~format::kKnownAttributes) in.fail("unknown attribute bits");
+  if (m.options.chunk_points == 0 || m.options.chunk_points > kMaxChunkPoints)
+    in.fail("chunk size " + std::to_string(m.options.chunk_points) + " out of range");
+  if (flags & ~(kStateShuffle | kStateHaveId)) in.fail("unknown flags");
+  if (nchunks > in.remaining() / 100) in.fail("chunk count larger than the state");
+  if (nchunks > 0 && !m.have_id) in.fail("chunks written but no store id");
+  m.chunks.resize(size_t(nchunks));
+  uint64_t offset = format::kPointsHeaderBytes, first = 0, raw = 0;
+  for (uint64_t i = 0; i < nchunks; ++i) {
+    ChunkInfo& c = m.chunks[size_t(i)];
+    c.id = i;
+    c.offset = in.get<uint64_t>();
+    c.compressed_size = in.get<uint32_t>();
+    c.raw_size = in.get<uint32_t>();
+    c.point_count = in.get<uint32_t>();
+    for (int k = 0; k < 3; ++k) c.origin[k] = in.get<double>();
+    c.bounds = get_box(in);
+    c.checksum = in.get<uint64_t>();
+    c.first_point = first;
+    if (c.offset != offset) in.fail("chunk " + std::to_string(i) + " is not contiguous");
+    if (c.point_count != m.options.chunk_points)
+      in.fail("chunk " + std::to_string(i) + " is not full");
+    offset += c.compressed_size;
+    first += c.point_count;
+    raw += c.raw_size;
+  }
+  const uint64_t npending = in.get<uint64_t>();
+  if (npending >= m.options.chunk_points) in.fail("more pending points than a chunk holds");
+  if (npending * kStatePointBytes != in.remaining()) in.fail("pending points do not match");
+  if (offset != durable || offset - format::kPointsHeaderBytes != m.compressed_total ||
+      raw != m.raw_total || first + npending != m.appended)
+    in.fail("the totals disagree with the chunk directory");
+  m.allocate_batches();
+  std::vector<Point>& pending = m.batches[0].slots[0].points;
+  pending.resize(size_t(npending));
+  for (Point& q : pending) {
+    q = Point{};
+    in.bytes(&q, kStatePointBytes);
+  }
+  in.done();
+
+  m.temp_dir = options.temp_dir.empty() ? dir + ".tmp." + std::to_string(::getpid())
+                                        : options.temp_dir;
+  while (m.temp_dir.size() > 1 && m.temp_dir.back() == '/') m.temp_dir.pop_back();
+  check_target(dir, options.replace_existing);
+  const std::string temp = points_temp(m.temp_dir);
+  m.points_file = fileio::AtomicFile::reopen(points_final(m.temp_dir), temp, durable,
+                                             size_t(4) << 20);
+  // Every unit written before the checkpoint is read back and checked: a chunk damaged on disk
+  // while the job was down must be found now, not after the store was published.
+  {
+    const int fd = fileio::open_for_read(temp);
+    try {
+      std::vector<uint8_t> bytes, decoded;
+      for (const ChunkInfo& c : m.chunks) {
+        bytes.resize(c.compressed_size);
+        fileio::pread_all(fd, bytes.data(), bytes.size(), c.offset, temp);
+        format::check_and_decompress(bytes.data(), c, m.store_id, m.chunks.size(), temp,
+                                     decoded);
+      }
+    } catch (...) {
+      fileio::close_fd(fd);
+      m.points_file->abandon();
+      throw;
+    }
+    fileio::close_fd(fd);
+  }
+  m.abandoned = false;
+  return w;
+}
+
+void StoreWriter::abandon() {
+  Impl& m = *impl_;
+  if (m.committed) return;
+  try {
+    m.wait();
+  } catch (...) {
+  }
+  if (m.points_file) m.points_file->abandon();
+  m.abandoned = true;
 }
 
 uint64_t StoreWriter::count() const { return impl_->appended; }

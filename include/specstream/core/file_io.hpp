@@ -18,6 +18,7 @@
 #include <cerrno>
 #include <cstddef>
 #include <cstdint>
+#include <cstring>
 #include <memory>
 #include <optional>
 #include <string>
@@ -88,6 +89,7 @@ class AtomicFile {
   const std::string& temp_path() const { return temp_path_; }
 
  private:
+  AtomicFile() = default;
   void flush();
   std::string final_path_, temp_path_;
   int fd_ = -1;
@@ -96,6 +98,52 @@ class AtomicFile {
   uint64_t size_ = 0;
   bool committed_ = false;
   bool abandoned_ = false;
+};
+
+// ---- checkpoint state blobs ---------------------------------------------------------------
+// Writers' checkpoints (StoreWriter, PatchRecordWriter, io::PointWriter) are opaque byte
+// strings a job stores and hands back after a crash. Layout: an 8-byte kind tag, a u32
+// version, the payload (fixed-width little-endian fields), and an xxHash64 of everything
+// before it, so a truncated, damaged or foreign blob is refused instead of misread.
+class StateOut {
+ public:
+  template <class T>
+  void put(T v) {
+    bytes(&v, sizeof v);
+  }
+  void bytes(const void* p, size_t n) { buf_.append(static_cast<const char*>(p), n); }
+  void str(const std::string& s) {
+    put<uint64_t>(s.size());
+    buf_ += s;
+  }
+  // Tag (exactly 8 characters) + version + payload + checksum.
+  std::string seal(const char* kind, uint32_t version) const;
+
+ private:
+  std::string buf_;
+};
+
+class StateIn {
+ public:
+  // Checks length, tag, version and checksum; errors are FormatError "<what> checkpoint: ...".
+  StateIn(const std::string& blob, const char* kind, uint32_t version, std::string what);
+  template <class T>
+  T get() {
+    T v;
+    bytes(&v, sizeof v);
+    return v;
+  }
+  void bytes(void* p, size_t n);
+  std::string str();
+  size_t remaining() const { return end_ - pos_; }
+  // Throws unless the payload was consumed exactly.
+  void done() const;
+  [[noreturn]] void fail(const std::string& msg) const;
+
+ private:
+  const std::string& blob_;
+  std::string what_;
+  size_t pos_ = 0, end_ = 0;
 };
 
 // ---- byte sources for readers ------------------------------------------------------------
