@@ -118,8 +118,9 @@ class StoreWriter {
   // size and truncates it to that, re-verifies the checksum of every chunk written up to the
   // checkpoint by reading its compressed bytes (FormatError naming the file, chunk and byte
   // offset), then continues. Appending the rest and commit() gives a store byte-identical to
-  // one written in one go. `options` must match the checkpointed writer's byte-affecting
-  // options (chunk_points, shuffle, store_id); batch_chunks and replace_existing may differ.
+  // one written in one go. The byte-affecting options (chunk_points, shuffle, store_id) come
+  // from the blob; `options` supplies temp_dir, batch_chunks and replace_existing. A resumed
+  // writer destroyed without commit() removes the temporary, like any writer.
   static std::unique_ptr<StoreWriter> resume(std::string dir, const std::string& state,
                                              const WriterOptions& options);
   // Stops background work and leaves the temporary directory in place, as a killed process
