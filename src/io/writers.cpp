@@ -308,8 +308,8 @@ std::unique_ptr<PointWriter> make_writer(const std::string& path, const WriteOpt
   if (fmt == "csv") return std::make_unique<XyzWriter>(path, options, count, false, ',', state);
   if (fmt == "las") return detail::make_las_writer(path, options, count, state);
   throw UsageError("cannot write '" + path +
-                   "': unknown output format; expected a .ply, .xyz, .pts, .txt, .csv, .las "
-                   "or .store name");
+                   "': unknown output format; expected a .ply, .xyz, .pts, .txt, .csv or .las "
+                   "name");
 }
 
 }  // namespace

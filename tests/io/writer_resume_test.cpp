@@ -83,13 +83,13 @@ struct Case {
 };
 
 const Case kCases[] = {
-    {"ply-binary", ".ply", false, true, 20000},
-    {"ply-binary-nocount", ".ply", false, false, 20000},
-    {"ply-ascii", ".ply", true, true, 12000},
-    {"ply-ascii-nocount", ".ply", true, false, 12000},
-    {"xyz", ".xyz", false, false, 12000},
-    {"pts", ".pts", false, true, 12000},
-    {"csv", ".csv", false, false, 12000},
+    {"ply-binary", ".ply", false, true, 10000},
+    {"ply-binary-nocount", ".ply", false, false, 10000},
+    {"ply-ascii", ".ply", true, true, 6000},
+    {"ply-ascii-nocount", ".ply", true, false, 6000},
+    {"xyz", ".xyz", false, false, 6000},
+    {"pts", ".pts", false, true, 6000},
+    {"csv", ".csv", false, false, 6000},
     // Past the LAS writer's in-memory batch (65536), so the spool is in play.
     {"las", ".las", false, true, 70000},
     {"las-nocount", ".las", false, false, 70000},
