@@ -45,8 +45,9 @@ void validate(const NormalParams& p, size_t n) {
   }
 }
 
-// Unit normal of the neighbourhood idx[0..m) of pts; false if there is no plane.
-bool fit_plane(std::span<const Point> pts, const uint32_t* idx, size_t m, float n[3]) {
+}  // namespace
+
+bool fit_normal(std::span<const Point> pts, const uint32_t* idx, size_t m, float n[3]) {
   if (m < 3) return false;
   // Relative to the first neighbour, so large coordinates lose no precision.
   const double* o = pts[idx[0]].p;
@@ -74,6 +75,8 @@ bool fit_plane(std::span<const Point> pts, const uint32_t* idx, size_t m, float 
   return true;
 }
 
+namespace {
+
 inline double dot(const float* a, const float* b) {
   return double(a[0]) * b[0] + double(a[1]) * b[1] + double(a[2]) * b[2];
 }
@@ -84,18 +87,8 @@ inline double dot(const float* a, const float* b) {
 // product is ~0 and says nothing. It is not used elsewhere because for two near points whose
 // offset is mostly noise along the normal, the mirror would flip n_i.
 inline double agreement(const Point& a, const Point& b) {
-  const double d = dot(a.n, b.n);
-  if (std::fabs(d) >= 0.5) return d;
-  double e[3], l2 = 0;
-  for (int k = 0; k < 3; ++k) {
-    e[k] = b.p[k] - a.p[k];
-    l2 += e[k] * e[k];
-  }
-  if (!(l2 > 0)) return d;
-  const double ae = a.n[0] * e[0] + a.n[1] * e[1] + a.n[2] * e[2];
-  const double be = b.n[0] * e[0] + b.n[1] * e[1] + b.n[2] * e[2];
-  const double m = std::clamp(d - 2 * ae * be / l2, -1.0, 1.0);
-  return std::fabs(m) > std::fabs(d) ? m : d;
+  const double e[3] = {b.p[0] - a.p[0], b.p[1] - a.p[1], b.p[2] - a.p[2]};
+  return normal_agreement(a.n, b.n, e);
 }
 
 inline void flip(float* n) {
@@ -170,6 +163,17 @@ class IndexedHeap {
 
 }  // namespace
 
+double normal_agreement(const float na[3], const float nb[3], const double e[3]) {
+  const double d = dot(na, nb);
+  if (std::fabs(d) >= 0.5) return d;
+  const double l2 = e[0] * e[0] + e[1] * e[1] + e[2] * e[2];
+  if (!(l2 > 0)) return d;
+  const double ae = na[0] * e[0] + na[1] * e[1] + na[2] * e[2];
+  const double be = nb[0] * e[0] + nb[1] * e[1] + nb[2] * e[2];
+  const double m = std::clamp(d - 2 * ae * be / l2, -1.0, 1.0);
+  return std::fabs(m) > std::fabs(d) ? m : d;
+}
+
 void estimate_block(std::span<Point> pts, const KnnIndex& index, size_t begin, size_t end,
                     const NormalParams& params, NormalStats& stats,
                     std::vector<uint32_t>* neighbours) {
@@ -190,7 +194,7 @@ void estimate_block(std::span<Point> pts, const KnnIndex& index, size_t begin, s
       if (i < begin || i >= end) continue;
       Point& q = pts[i];
       const size_t m = index.query(q.p, kq, params.radius, idx.data(), d2.data());
-      if (!fit_plane(pts, idx.data(), std::min<size_t>(m, params.k), q.n)) {
+      if (!fit_normal(pts, idx.data(), std::min<size_t>(m, params.k), q.n)) {
         q.n[0] = q.n[1] = 0;
         q.n[2] = 1;
         ++bad;
@@ -224,8 +228,10 @@ void orient_towards(std::span<Point> pts, const double viewpoint[3], NormalStats
 }
 
 void orient_by_propagation(std::span<Point> pts, std::span<const uint32_t> neighbours,
-                           uint32_t orient_k, NormalStats& stats) {
+                           uint32_t orient_k, NormalStats& stats,
+                           std::vector<uint32_t>* component) {
   const size_t n = pts.size();
+  if (component) component->assign(n, kNone);
   if (n == 0) return;
   if (neighbours.size() != n * orient_k)
     throw Error("orientation graph: expected " + std::to_string(orient_k) +
@@ -278,6 +284,7 @@ void orient_by_propagation(std::span<Point> pts, std::span<const uint32_t> neigh
       const uint32_t i = heap.pop();
       done[i] = 1;
       ++size;
+      if (component) (*component)[i] = static_cast<uint32_t>(components - 1);
       if (parent[i] != kNone) {
         const double d = agreement(pts[parent[i]], pts[i]);
         if (d < 0) flip(pts[i].n);

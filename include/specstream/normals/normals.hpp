@@ -81,7 +81,21 @@ void orient_towards(std::span<Point> pts, const double viewpoint[3], NormalStats
 // Consistent orientation over a kNN graph (orient_k neighbours per point, UINT32_MAX = none),
 // as described above. `neighbours` holds orient_k entries per point (estimate_block's output);
 // edges are used in both directions.
+// When `component` is not null it receives the connected component of every point (0, 1, ...
+// in the order the components were grown: component c's root is its highest point).
 void orient_by_propagation(std::span<Point> pts, std::span<const uint32_t> neighbours,
-                           uint32_t orient_k, NormalStats& stats);
+                           uint32_t orient_k, NormalStats& stats,
+                           std::vector<uint32_t>* component = nullptr);
+
+// ---- building blocks shared with the out-of-core driver (out_of_core.hpp) -----------------
+// The PCA fit: unit normal of the neighbourhood pts[idx[0..m)) (nearest first, the point itself
+// included) into n; false when there is no plane (m < 3 or no spread). The same floating-point
+// operations in the same order for the same neighbours, so any caller gets the same bits.
+bool fit_normal(std::span<const Point> pts, const uint32_t* idx, size_t m, float n[3]);
+
+// Signed agreement of normal nb (at a point offset by e from the point of na) with na: the dot
+// product, or where that is weak (< 0.5 in magnitude, a crease) the dot product of nb with na
+// mirrored in the plane bisecting e, whichever is larger in magnitude (docs/normals.md).
+double normal_agreement(const float na[3], const float nb[3], const double e[3]);
 
 }  // namespace specstream::normals
