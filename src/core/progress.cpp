@@ -88,6 +88,12 @@ Progress::~Progress() {
   }
 }
 
+void Progress::resume_from(uint64_t n) {
+  before_ = n;
+  done_.store(n, std::memory_order_relaxed);
+  if (!quiet_) next_check_.store(n + check_every_, std::memory_order_relaxed);
+}
+
 void Progress::maybe_report(uint64_t done) {
   std::unique_lock<std::mutex> lock(mutex_, std::try_to_lock);
   if (!lock.owns_lock() || finished_) return;  // another thread is drawing: skip, never wait
@@ -109,7 +115,8 @@ void Progress::finish() {
 }
 
 void Progress::draw(uint64_t done, double elapsed, bool final_line, bool complete) {
-  const double rate = elapsed > 0 ? done / elapsed : 0.0;
+  const uint64_t now_done = done > before_ ? done - before_ : 0;  // this run's share
+  const double rate = elapsed > 0 ? now_done / elapsed : 0.0;
   const bool known = total_ > 0;
   const double fraction = known ? std::min(1.0, double(done) / double(total_)) : 0.0;
   const double eta = (known && rate > 0 && done < total_) ? (total_ - done) / rate : 0.0;
@@ -118,7 +125,12 @@ void Progress::draw(uint64_t done, double elapsed, bool final_line, bool complet
   if (final_line) {
     std::snprintf(buf, sizeof buf, "%llu", static_cast<unsigned long long>(done));
     line = phase_ + (complete ? ": done (" : ": stopped (") + buf + " " + unit_ + " in " +
-           duration_text(elapsed) + (elapsed > 0 ? ", " + rate_text(rate, unit_) : "") + ")";
+           duration_text(elapsed) + (elapsed > 0 ? ", " + rate_text(rate, unit_) : "");
+    if (before_) {
+      std::snprintf(buf, sizeof buf, "%llu", static_cast<unsigned long long>(before_));
+      line += std::string(", ") + buf + " of them done before the resume";
+    }
+    line += ")";
   } else if (style_.terminal) {
     line = phase_ + " ";
     if (known) {

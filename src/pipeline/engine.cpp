@@ -1,91 +1,49 @@
 #include "specstream/pipeline/engine.hpp"
 
+#include <fcntl.h>
+#include <sys/statvfs.h>
+#include <unistd.h>
+
 #include <tbb/enumerable_thread_specific.h>
-#include <tbb/flow_graph.h>
-#include <tbb/global_control.h>
-#include <tbb/info.h>
 
 #include <algorithm>
-#include <atomic>
-#include <chrono>
-#include <condition_variable>
+#include <csignal>
+#include <cstdio>
 #include <filesystem>
-#include <list>
-#include <mutex>
 #include <nlohmann/json.hpp>
-#include <thread>
-#include <unordered_map>
 
+#include "engine_internal.hpp"
 #include "specstream/bsp/block_tree.hpp"
 #include "specstream/bsp/out_of_core.hpp"
+#include "specstream/core/blob.hpp"
 #include "specstream/core/error.hpp"
 #include "specstream/core/file_io.hpp"
-#include "specstream/core/memory.hpp"
+#include "specstream/core/interrupt.hpp"
+#include "specstream/core/progress.hpp"
 #include "specstream/io/point_stream.hpp"
 #include "specstream/layout/patch_records.hpp"
+#include "specstream/pipeline/job.hpp"
 #include "specstream/pipeline/patch_stages.hpp"
 #include "specstream/store/store.hpp"
 
 namespace specstream::pipeline {
 namespace fs = std::filesystem;
+using detail::Clock;
+using detail::ordered_stream;
+using detail::read_range;
+using detail::seconds_since;
+
 namespace {
 
-using Clock = std::chrono::steady_clock;
-double seconds_since(Clock::time_point t0) {
-  return std::chrono::duration<double>(Clock::now() - t0).count();
-}
+constexpr uint32_t kTagImport = 0x54504d49;   // "IMPT"
+constexpr uint32_t kTagLayout = 0x5459414c;   // "LAYT"
+constexpr uint32_t kTagSummary = 0x4d555350;  // "PSUM"
+constexpr uint32_t kTagRecords = 0x53434552;  // "RECS"
+constexpr uint32_t kTagFilter = 0x544c4946;   // "FILT"
+const std::vector<std::string> kPhases = {"import", "bsp", "layout", "records", "filter"};
 
-// Samples RssAnon (private memory, not mapped file pages) every few milliseconds and keeps the
-// largest value: the figure the memory budget is about.
-class PeakSampler {
- public:
-  PeakSampler() : thread_([this] { run(); }) {}
-  ~PeakSampler() { stop(); }
-  uint64_t stop() {
-    {
-      std::lock_guard lock(mutex_);
-      done_ = true;
-    }
-    cv_.notify_all();
-    if (thread_.joinable()) thread_.join();
-    return peak_.load();
-  }
-  uint64_t peak() const { return peak_.load(); }
-
- private:
-  void run() {
-    std::unique_lock lock(mutex_);
-    while (!done_) {
-      const uint64_t now = read_memory_use().rss_anon;
-      if (now > peak_.load()) peak_.store(now);
-      cv_.wait_for(lock, std::chrono::milliseconds(5));
-    }
-    const uint64_t now = read_memory_use().rss_anon;
-    if (now > peak_.load()) peak_.store(now);
-  }
-  std::mutex mutex_;
-  std::condition_variable cv_;
-  bool done_ = false;
-  std::atomic<uint64_t> peak_{0};
-  std::thread thread_;
-};
-
-std::string job_file(const std::string& job, const char* name) { return (fs::path(job) / name).string(); }
-
-// Reads points [begin, begin + count) of a store into `out` (appending), chunk by chunk.
-void read_range(const store::StoreReader& s, uint64_t begin, uint64_t count, std::vector<Point>& out) {
-  if (count == 0) return;
-  const uint64_t per = s.chunk_points();
-  uint64_t i = begin;
-  const uint64_t end = begin + count;
-  while (i < end) {
-    const uint64_t c = i / per;
-    auto chunk = s.chunk(c);
-    const uint64_t first = chunk->first_point;
-    const uint64_t stop = std::min<uint64_t>(end, first + chunk->points.size());
-    out.insert(out.end(), chunk->points.begin() + (i - first), chunk->points.begin() + (stop - first));
-    i = stop;
-  }
+std::string job_file(const std::string& job, const std::string& name) {
+  return (fs::path(job) / name).string();
 }
 
 uint64_t dir_bytes(const std::string& dir) {
@@ -96,12 +54,26 @@ uint64_t dir_bytes(const std::string& dir) {
   return total;
 }
 
+void remove_path(const std::string& p) {
+  std::error_code ec;
+  fs::remove_all(p, ec);
+}
+
+// Temporaries a killed process left (the default "<name>.tmp.<pid>" names); the job lock is
+// held, so no live process owns them.
+void remove_stale_temporaries(const std::string& dir) {
+  std::error_code ec;
+  std::vector<fs::path> stale;
+  for (auto& e : fs::directory_iterator(dir, ec))
+    if (e.path().filename().string().find(".tmp.") != std::string::npos) stale.push_back(e.path());
+  for (auto& p : stale) fs::remove_all(p, ec);
+}
+
 struct PatchSummary {
   uint64_t begin = 0;
   uint32_t count = 0;
   uint32_t block = 0;
   Box3 box;
-  double spacing = 0;
   geom::NormalCone cone;
   std::vector<uint32_t> neighbours;
 };
@@ -112,7 +84,6 @@ bool boxes_touch(const Box3& a, const Box3& b, double tol) {
   return true;
 }
 
-// Record -> the fields of a PreparedPatch the per-patch stages need.
 PreparedPatch prepared_from(const layout::PatchRecord& r) {
   PreparedPatch p;
   p.frame = r.frame;
@@ -124,7 +95,7 @@ PreparedPatch prepared_from(const layout::PatchRecord& r) {
   return p;
 }
 
-nlohmann::json layout_params_json(const EngineParams& p) {
+nlohmann::ordered_json layout_params_json(const EngineParams& p) {
   nlohmann::ordered_json j;
   j["format"] = "specstream-job-layout";
   j["version"] = 1;
@@ -141,90 +112,762 @@ nlohmann::json layout_params_json(const EngineParams& p) {
   return j;
 }
 
-// A bounded LRU cache of shared values keyed by patch id; values are made outside the lock
-// (two threads may make the same one: the results are identical, one is kept).
-template <class Value>
-class LruCache {
+// Test hooks, from the environment: SPECSTREAM_TRACE=FILE keeps "<phase> <items>" of the
+// newest item a phase finished in FILE (one pwrite, no fsync: it survives SIGKILL, which is
+// what the crash tests need to measure the work a kill cost), and SPECSTREAM_KILL_AT=PHASE:N
+// raises SIGKILL once the phase has finished N items (whitebox kill points).
+class Hooks {
  public:
-  explicit LruCache(uint64_t capacity) : capacity_(capacity) {}
-  template <class Make, class Size>
-  std::shared_ptr<const Value> get(uint32_t key, Make&& make, Size&& size_of) {
-    {
-      std::lock_guard lock(mutex_);
-      auto it = map_.find(key);
-      if (it != map_.end()) {
-        order_.splice(order_.begin(), order_, it->second.where);
-        return it->second.value;
+  Hooks() {
+    if (const char* t = std::getenv("SPECSTREAM_TRACE"); t && *t)
+      fd_ = ::open(t, O_WRONLY | O_CREAT | O_CLOEXEC, 0644);
+    if (const char* k = std::getenv("SPECSTREAM_KILL_AT"); k && *k) {
+      std::string s(k);
+      const size_t colon = s.find(':');
+      if (colon != std::string::npos) {
+        kill_phase_ = s.substr(0, colon);
+        kill_at_ = std::strtoull(s.c_str() + colon + 1, nullptr, 10);
       }
     }
-    std::shared_ptr<const Value> v = make();
-    const uint64_t bytes = size_of(*v);
-    std::lock_guard lock(mutex_);
-    ++made_;
-    auto it = map_.find(key);
-    if (it != map_.end()) return it->second.value;
-    order_.push_front(key);
-    map_.emplace(key, Entry{v, bytes, order_.begin()});
-    bytes_ += bytes;
-    while (bytes_ > capacity_ && order_.size() > 1) {
-      const uint32_t victim = order_.back();
-      order_.pop_back();
-      auto vit = map_.find(victim);
-      bytes_ -= vit->second.bytes;
-      map_.erase(vit);
-    }
-    return v;
   }
-  uint64_t made() const {
-    std::lock_guard lock(mutex_);
-    return made_;
+  ~Hooks() {
+    if (fd_ >= 0) ::close(fd_);
+  }
+  void step(const std::string& phase, uint64_t items) {
+    if (fd_ >= 0) {
+      char buf[64];
+      std::memset(buf, ' ', sizeof buf);
+      const int n = std::snprintf(buf, sizeof buf, "%s %llu", phase.c_str(),
+                                  static_cast<unsigned long long>(items));
+      buf[n] = ' ';
+      buf[63] = '\n';
+      [[maybe_unused]] ssize_t w = ::pwrite(fd_, buf, sizeof buf, 0);
+    }
+    if (!kill_phase_.empty() && phase == kill_phase_ && items >= kill_at_) ::raise(SIGKILL);
   }
 
  private:
-  struct Entry {
-    std::shared_ptr<const Value> value;
-    uint64_t bytes;
-    std::list<uint32_t>::iterator where;
-  };
-  uint64_t capacity_;
-  mutable std::mutex mutex_;
-  std::list<uint32_t> order_;
-  std::unordered_map<uint32_t, Entry> map_;
-  uint64_t bytes_ = 0;
-  uint64_t made_ = 0;
+  int fd_ = -1;
+  std::string kill_phase_;
+  uint64_t kill_at_ = 0;
 };
 
-int worker_threads() { return tbb::this_task_arena::max_concurrency(); }
+// What every phase gets: where, with what budget, and the journal (null for the commands that
+// are not resumable: `filter JOB OUT` on an existing layout).
+struct Ctx {
+  std::string dir;
+  EngineParams params;
+  MemoryPlan plan;
+  Journal* journal = nullptr;
+  detail::PeakSampler* sampler = nullptr;
+  std::vector<std::string>* notes = nullptr;
+  Hooks hooks;
+  void note(const std::string& s) {
+    if (notes) notes->push_back(s);
+  }
+};
 
-// Runs make(id) for ids 0..count-1 in a flow graph (at most `in_flight` at once) and hands
-// the results to consume(result) serially in id order.
-template <class Result, class Make, class Consume>
-void ordered_stream(uint32_t count, uint32_t in_flight, Make&& make, Consume&& consume) {
-  using namespace tbb::flow;
-  using Msg = std::shared_ptr<Result>;
-  graph g;
-  uint32_t next = 0;
-  input_node<uint32_t> source(g, [&](tbb::flow_control& fc) -> uint32_t {
-    if (next >= count) {
-      fc.stop();
-      return 0;
+// Tries the newest few checkpoints of a phase, newest first; `resume` throws FormatError when
+// the state (or what it points at) is damaged, and an older checkpoint is tried.
+template <class Resume>
+bool resume_phase(Ctx& c, const std::string& phase, int tries, Resume&& resume) {
+  if (!c.journal) return false;
+  auto list = c.journal->units(phase);
+  int tried = 0;
+  for (auto it = list.rbegin(); it != list.rend() && tried < tries; ++it, ++tried) {
+    auto blob = c.journal->load(*it);
+    if (!blob) {
+      c.note(phase + ": checkpoint " + it->file + " is missing or damaged; trying an older one");
+      continue;
     }
-    return next++;
+    try {
+      resume(*blob, *it);
+      return true;
+    } catch (const FormatError& e) {
+      c.note(phase + ": cannot continue from unit " + std::to_string(it->unit) + ": " + e.what());
+    }
+  }
+  if (!list.empty()) c.note(phase + ": no usable checkpoint; the phase starts over");
+  return false;
+}
+
+// ---- import --------------------------------------------------------------------------------
+uint64_t phase_import(Ctx& c, const std::string& input, const std::string& store_dir,
+                      PhaseReport& pr) {
+  const std::string partial = store_dir + ".partial";
+  auto reader = io::open_point_reader(input);
+  store::WriterOptions wo;
+  wo.temp_dir = partial;
+  std::unique_ptr<store::StoreWriter> writer;
+  uint64_t consumed = 0, unit = 0;
+  resume_phase(c, "import", 3, [&](const std::string& blob, const JournalEntry& e) {
+    BlobReader r(blob, kTagImport, job_file(c.dir, e.file));
+    const uint64_t n = r.u64();
+    const std::string ws = r.str();
+    r.expect_end();
+    writer = store::StoreWriter::resume(store_dir, ws, wo);
+    consumed = n;
+    unit = e.unit + 1;
   });
-  limiter_node<uint32_t> limiter(g, std::max<uint32_t>(1, in_flight));
-  function_node<uint32_t, Msg> work(g, unlimited, [&](uint32_t id) { return make(id); });
-  sequencer_node<Msg> order(g, [](const Msg& m) { return size_t(m->id); });
-  function_node<Msg, continue_msg> sink(g, serial, [&](const Msg& m) {
-    consume(*m);
-    return continue_msg();
+  if (writer) {
+    reader->skip(consumed);
+    pr.resumed_from = consumed;
+  } else {
+    remove_path(partial);
+    remove_path(store_dir);
+    writer = std::make_unique<store::StoreWriter>(store_dir, reader->info().attributes, wo);
+  }
+  Progress progress("import", reader->info().count.value_or(0), "points");
+  progress.resume_from(consumed);
+  const uint64_t per_unit = std::max<uint64_t>(1, c.params.unit_points);
+  uint64_t next_unit_end = (consumed / per_unit + 1) * per_unit;
+  auto checkpoint = [&] {
+    BlobWriter w(kTagImport);
+    w.u64(consumed);
+    w.str(writer->checkpoint());
+    c.journal->record("import", unit++, w.finish());
+  };
+  std::vector<Point> batch(65536);
+  while (size_t n = reader->read(batch.data(), batch.size())) {
+    writer->append(batch.data(), n);
+    consumed += n;
+    progress.advance(n);
+    c.hooks.step("import", consumed);
+    if (consumed >= next_unit_end) {
+      checkpoint();
+      next_unit_end = (consumed / per_unit + 1) * per_unit;
+    }
+    if (interrupt_signal()) {
+      checkpoint();
+      throw_if_interrupted();
+    }
+  }
+  writer->commit();
+  progress.finish();
+  pr.items = consumed;
+  c.journal->record_done("import");
+  return reader->dropped_points();
+}
+
+// ---- bsp -------------------------------------------------------------------------------------
+bsp::BlockTree phase_bsp(Ctx& c, const std::string& input_store, LayoutReport& report) {
+  const std::string bsp_store = job_file(c.dir, "bsp.store");
+  const std::string tmp = job_file(c.dir, "tmp");
+  remove_path(bsp_store);
+  remove_path(tmp);
+  fileio::make_dirs(tmp);
+  bsp::BlockTree tree;
+  {
+    store::ReaderOptions ro;
+    ro.cache_bytes = std::min<uint64_t>(c.plan.chunk_cache, 64ull << 20);
+    store::StoreReader input(input_store, ro);
+    if (!(input.attributes() & kAttrNormal))
+      throw Error(input_store + ": the points have no normals; spectral processing needs a "
+                  "normal per point (`specstream import --estimate-normals` makes them)");
+    if (input.count() == 0) throw Error(input_store + ": the store holds no points");
+    bsp::BlockParams bp;
+    bp.block_points = c.params.block_points;
+    c.hooks.step("bsp", 0);
+    tree = bsp::build_blocks(input, bsp_store, bp,
+                             std::max(c.plan.bsp_buffers, bsp::min_memory_bytes(input, bp)), tmp);
+  }
+  bsp::write_block_tree(tree, job_file(c.dir, "blocks.bin"));
+  remove_path(tmp);
+  if (c.journal) c.journal->record_done("bsp");
+  c.hooks.step("bsp", 1);
+  report.points = tree.points;
+  report.blocks = tree.block_count();
+  return tree;
+}
+
+// ---- layout ----------------------------------------------------------------------------------
+struct LayoutState {
+  std::vector<PatchSummary> patches;
+  std::vector<uint32_t> block_first_patch;  // per block, then the total
+  double spacing_sum = 0;
+  uint64_t spacing_n = 0;
+};
+
+std::string summary_name(uint32_t first_block) {
+  char buf[48];
+  std::snprintf(buf, sizeof buf, "layout/summary-%06u.bin", first_block);
+  return buf;
+}
+
+// The patch summaries of blocks [first, first + n): what the later phases need of the layout.
+std::string encode_summaries(const LayoutState& s, uint32_t first, uint32_t n) {
+  BlobWriter w(kTagSummary);
+  w.u32(first);
+  w.u32(n);
+  const uint32_t p0 = s.block_first_patch[first];
+  const uint32_t p1 = first + n < s.block_first_patch.size()
+                          ? s.block_first_patch[first + n]
+                          : static_cast<uint32_t>(s.patches.size());
+  w.u32(p0);
+  w.u32(p1 - p0);
+  for (uint32_t b = first; b < first + n; ++b) w.u32(s.block_first_patch[b]);
+  for (uint32_t i = p0; i < p1; ++i) {
+    const PatchSummary& p = s.patches[i];
+    w.u64(p.begin);
+    w.u32(p.count);
+    w.u32(p.block);
+    w.pod(p.box);
+    w.f64(p.cone.axis.x());
+    w.f64(p.cone.axis.y());
+    w.f64(p.cone.axis.z());
+    w.f64(p.cone.half_angle);
+    w.vec(p.neighbours);
+  }
+  return w.finish();
+}
+
+// Appends the summaries of one file; returns the number of blocks it held.
+uint32_t decode_summaries(const std::string& blob, const std::string& what, uint32_t first,
+                          LayoutState& s) {
+  BlobReader r(blob, kTagSummary, what);
+  if (r.u32() != first) throw FormatError(what + ": summary of other blocks");
+  const uint32_t n = r.u32(), p0 = r.u32(), np = r.u32();
+  if (p0 != s.patches.size()) throw FormatError(what + ": patch ids do not follow on");
+  for (uint32_t b = 0; b < n; ++b) s.block_first_patch.push_back(r.u32());
+  for (uint32_t i = 0; i < np; ++i) {
+    PatchSummary p;
+    p.begin = r.u64();
+    p.count = r.u32();
+    p.block = r.u32();
+    p.box = r.pod<Box3>();
+    const double x = r.f64(), y = r.f64(), z = r.f64();
+    p.cone.axis = Eigen::Vector3d(x, y, z);
+    p.cone.half_angle = r.f64();
+    p.neighbours = r.vec<uint32_t>();
+    s.patches.push_back(std::move(p));
+  }
+  r.expect_end();
+  return n;
+}
+
+std::string read_file_bytes(const std::string& path) {
+  const int fd = fileio::open_for_read(path);
+  std::string out;
+  char buf[1 << 16];
+  try {
+    while (size_t n = fileio::read_some(fd, buf, sizeof buf, path)) out.append(buf, n);
+  } catch (...) {
+    fileio::close_fd(fd);
+    throw;
+  }
+  fileio::close_fd(fd);
+  return out;
+}
+
+void write_file_atomic(const std::string& path, const std::string& bytes) {
+  fileio::AtomicFile f(path);
+  f.write(bytes.data(), bytes.size());
+  f.commit();
+}
+
+// Reads the summary files covering blocks [0, blocks); FormatError if one is missing/damaged.
+LayoutState load_summaries(const std::string& dir, uint32_t blocks) {
+  LayoutState s;
+  uint32_t b = 0;
+  while (b < blocks) {
+    const std::string path = job_file(dir, summary_name(b));
+    if (!fs::exists(path)) throw FormatError(path + ": missing");
+    const uint32_t n = decode_summaries(read_file_bytes(path), path, b, s);
+    if (n == 0) throw FormatError(path + ": holds no blocks");
+    b += n;
+  }
+  if (b != blocks) throw FormatError(dir + "/layout: summaries cover " + std::to_string(b) +
+                                     " blocks, not " + std::to_string(blocks));
+  s.block_first_patch.push_back(static_cast<uint32_t>(s.patches.size()));
+  return s;
+}
+
+uint32_t blocks_in_flight(const EngineParams& p) {
+  // A block in flight holds its points twice (as read, and in patch order) plus the layout's
+  // own arrays: about 200 bytes a point.
+  const uint64_t per_block = uint64_t(p.block_points) * 200;
+  return static_cast<uint32_t>(std::clamp<uint64_t>(p.memory / 4 / std::max<uint64_t>(1, per_block),
+                                                    1, detail::worker_threads() + 1));
+}
+
+LayoutState phase_layout(Ctx& c, const bsp::BlockTree& tree, LayoutReport& report,
+                         PhaseReport& pr) {
+  const std::string bsp_store = job_file(c.dir, "bsp.store");
+  const std::string points_store = job_file(c.dir, "points.store");
+  const std::string partial = points_store + ".partial";
+  fileio::make_dirs(job_file(c.dir, "layout"));
+  const uint32_t nblocks = tree.block_count();
+
+  store::ReaderOptions ro;
+  const uint32_t flight = blocks_in_flight(c.params);
+  ro.cache_bytes = std::min<uint64_t>(c.plan.chunk_cache,
+                                      uint64_t(flight + 1) * 65536 * sizeof(Point) + 4096);
+  store::StoreReader bsp_points(bsp_store, ro);
+  bsp::check_tree_matches_store(tree, bsp_points, job_file(c.dir, "blocks.bin"));
+  store::WriterOptions wo;
+  wo.store_id = bsp_points.store_id() ^ 0x5bd1e9955bd1e995ull;
+  wo.batch_chunks = 1;  // compression runs behind the layout; a deeper queue only costs memory
+  // Small chunks: patches read a few thousand points at random places, and every decoded
+  // chunk a patch in flight holds counts against the budget whether the cache kept it or not.
+  wo.chunk_points = 16384;
+  wo.temp_dir = partial;
+
+  LayoutState st;
+  std::unique_ptr<store::StoreWriter> writer;
+  uint32_t next_block = 0;
+  uint64_t written = 0, unit = 0;
+  resume_phase(c, "layout", 3, [&](const std::string& blob, const JournalEntry& e) {
+    BlobReader r(blob, kTagLayout, job_file(c.dir, e.file));
+    const uint32_t nb = r.u32();
+    const uint64_t w = r.u64();
+    const double ss = r.f64();
+    const uint64_t sn = r.u64();
+    const std::string ws = r.str();
+    r.expect_end();
+    LayoutState loaded = load_summaries(c.dir, nb);
+    loaded.block_first_patch.pop_back();
+    writer = store::StoreWriter::resume(points_store, ws, wo);
+    st = std::move(loaded);
+    st.spacing_sum = ss;
+    st.spacing_n = sn;
+    next_block = nb;
+    written = w;
+    unit = e.unit + 1;
   });
-  make_edge(source, limiter);
-  make_edge(limiter, work);
-  make_edge(work, order);
-  make_edge(order, sink);
-  make_edge(sink, limiter.decrementer());
-  source.activate();
-  g.wait_for_all();  // rethrows the first exception a body threw, after cancelling the graph
+  if (!writer) {
+    remove_path(partial);
+    remove_path(points_store);
+    remove_path(job_file(c.dir, "layout"));
+    fileio::make_dirs(job_file(c.dir, "layout"));
+    writer = std::make_unique<store::StoreWriter>(points_store, bsp_points.attributes(), wo);
+  }
+  pr.resumed_from = next_block;
+  pr.items = nblocks;
+  uint32_t unit_first_block = next_block;
+  auto checkpoint = [&](uint32_t blocks_done) {
+    if (!c.journal) return;
+    if (blocks_done > unit_first_block)
+      write_file_atomic(job_file(c.dir, summary_name(unit_first_block)),
+                        encode_summaries(st, unit_first_block, blocks_done - unit_first_block));
+    BlobWriter w(kTagLayout);
+    w.u32(blocks_done);
+    w.u64(written);
+    w.f64(st.spacing_sum);
+    w.u64(st.spacing_n);
+    w.str(writer->checkpoint());
+    c.journal->record("layout", unit++, w.finish());
+    unit_first_block = blocks_done;
+  };
+
+  const uint32_t unit_blocks =
+      static_cast<uint32_t>(std::max<uint64_t>(1, c.params.unit_points / c.params.block_points));
+  struct Made {
+    uint32_t id = 0;
+    std::vector<Point> ordered;
+    std::vector<PatchSummary> patches;  // block-local patch ids in neighbours, begin relative
+    double spacing_sum = 0;
+    uint64_t spacing_n = 0;
+    double seconds_clustering = 0, seconds_merging = 0;
+  };
+  Progress progress("layout", tree.points, "points");
+  progress.resume_from(next_block < nblocks ? tree.block_node(next_block).begin : tree.points);
+  ordered_stream<Made>(
+      next_block, nblocks, flight,
+      [&](uint32_t b) {
+        auto m = std::make_shared<Made>();
+        m->id = b;
+        const bsp::BlockNode& node = tree.block_node(b);
+        std::vector<Point> block;
+        block.reserve(node.count());
+        read_range(bsp_points, node.begin, node.count(), block);
+        layout::PatchLayout lay = layout::build_layout(block, c.params.spectral.layout);
+        m->seconds_clustering = lay.stats.seconds_clustering;
+        m->seconds_merging = lay.stats.seconds_merging + lay.stats.seconds_neighbours;
+        for (const auto& leaf : lay.leaves) {
+          m->spacing_sum += leaf.spacing;
+          ++m->spacing_n;
+        }
+        m->ordered.reserve(block.size());
+        uint64_t local = 0;
+        for (const layout::Patch& p : lay.patches) {
+          for (uint32_t i : p.points) m->ordered.push_back(block[i]);
+          PatchSummary s;
+          s.begin = local;
+          s.count = static_cast<uint32_t>(p.points.size());
+          s.block = b;
+          s.box = p.box;
+          s.cone = p.cone;
+          s.neighbours = p.neighbours;
+          local += p.points.size();
+          m->patches.push_back(std::move(s));
+        }
+        return m;
+      },
+      [&](Made& m) {
+        const uint32_t base = static_cast<uint32_t>(st.patches.size());
+        st.block_first_patch.push_back(base);
+        for (PatchSummary& s : m.patches) {
+          s.begin += written;
+          for (uint32_t& nb : s.neighbours) nb += base;
+          st.patches.push_back(std::move(s));
+        }
+        writer->append(m.ordered.data(), m.ordered.size());
+        written += m.ordered.size();
+        st.spacing_sum += m.spacing_sum;
+        st.spacing_n += m.spacing_n;
+        report.seconds_clustering += m.seconds_clustering;
+        report.seconds_merging += m.seconds_merging;
+        progress.advance(m.ordered.size());
+        const uint32_t done = m.id + 1;
+        c.hooks.step("layout", done);
+        if (done < nblocks && (done % unit_blocks == 0 || interrupt_signal())) checkpoint(done);
+        throw_if_interrupted();
+      });
+  if (c.journal && nblocks > unit_first_block)
+    write_file_atomic(job_file(c.dir, summary_name(unit_first_block)),
+                      encode_summaries(st, unit_first_block, nblocks - unit_first_block));
+  writer->commit();
+  progress.finish();
+  st.block_first_patch.push_back(static_cast<uint32_t>(st.patches.size()));
+  if (c.journal) c.journal->record_done("layout");
+  remove_path(bsp_store);  // points.store holds the same points in the final order
+  return st;
+}
+
+// Neighbours across block borders: patches of adjacent blocks whose boxes, grown by two point
+// spacings, touch. Cheap, so it is recomputed rather than journaled.
+uint64_t link_blocks(const bsp::BlockTree& tree, LayoutState& st) {
+  const double spacing = st.spacing_n ? st.spacing_sum / st.spacing_n : 0.0;
+  const double tol = 2.0 * spacing;
+  uint64_t pairs = 0;
+  auto& patches = st.patches;
+  const auto& first = st.block_first_patch;
+  for (auto [a, b] : tree.adjacent_blocks(tol)) {
+    for (uint32_t i = first[a]; i < first[a + 1]; ++i)
+      for (uint32_t j = first[b]; j < first[b + 1]; ++j)
+        if (boxes_touch(patches[i].box, patches[j].box, tol)) {
+          patches[i].neighbours.push_back(j);
+          patches[j].neighbours.push_back(i);
+          ++pairs;
+        }
+  }
+  for (auto& p : patches) {
+    std::sort(p.neighbours.begin(), p.neighbours.end());
+    p.neighbours.erase(std::unique(p.neighbours.begin(), p.neighbours.end()), p.neighbours.end());
+  }
+  return pairs;
+}
+
+// True when patch i ends a unit: its points cross a multiple of unit_points.
+bool ends_unit(uint64_t begin, uint64_t count, uint64_t per_unit) {
+  return (begin + count) / per_unit > begin / per_unit;
+}
+
+// ---- records ---------------------------------------------------------------------------------
+void phase_records(Ctx& c, const LayoutState& st, LayoutReport& report, PhaseReport& pr) {
+  const std::string records_path = job_file(c.dir, "patches.rec");
+  const std::string partial = records_path + ".partial";
+  const auto& patches = st.patches;
+  const uint32_t count = static_cast<uint32_t>(patches.size());
+  store::ReaderOptions ro;
+  ro.cache_bytes = c.plan.chunk_cache;
+  store::StoreReader pts(job_file(c.dir, "points.store"), ro);
+
+  std::unique_ptr<layout::PatchRecordWriter> writer;
+  uint32_t next = 0;
+  uint64_t overlap_total = 0, unit = 0;
+  resume_phase(c, "records", 3, [&](const std::string& blob, const JournalEntry& e) {
+    BlobReader r(blob, kTagRecords, job_file(c.dir, e.file));
+    const uint32_t n = r.u32();
+    const uint64_t ov = r.u64();
+    const std::string ws = r.str();
+    r.expect_end();
+    if (n > count) throw FormatError(job_file(c.dir, e.file) + ": more patches than the layout");
+    writer = layout::PatchRecordWriter::resume(records_path, ws, partial);
+    next = n;
+    overlap_total = ov;
+    unit = e.unit + 1;
+  });
+  if (!writer) {
+    remove_path(partial);
+    remove_path(records_path);
+    writer = std::make_unique<layout::PatchRecordWriter>(records_path, pts.store_id(), partial);
+  }
+  pr.resumed_from = next;
+  pr.items = count;
+  auto checkpoint = [&](uint32_t done) {
+    if (!c.journal) return;
+    BlobWriter w(kTagRecords);
+    w.u32(done);
+    w.u64(overlap_total);
+    w.str(writer->checkpoint());
+    c.journal->record("records", unit++, w.finish());
+  };
+  tbb::enumerable_thread_specific<PatchScratch> scratch;
+  struct Made {
+    uint32_t id = 0;
+    layout::PatchRecord record;
+  };
+  Progress progress("records", count, "patches");
+  progress.resume_from(next);
+  const uint64_t per_unit = std::max<uint64_t>(1, c.params.unit_points);
+  ordered_stream<Made>(
+      next, count, c.plan.in_flight,
+      [&](uint32_t id) {
+        auto m = std::make_shared<Made>();
+        m->id = id;
+        const PatchSummary& s = patches[id];
+        std::vector<Point> interior, candidates;
+        std::vector<uint64_t> candidate_ids;
+        read_range(pts, s.begin, s.count, interior);
+        for (uint32_t nb : s.neighbours) {
+          const size_t before = candidates.size();
+          read_range(pts, patches[nb].begin, patches[nb].count, candidates);
+          for (size_t k = before; k < candidates.size(); ++k)
+            candidate_ids.push_back(patches[nb].begin + (k - before));
+        }
+        PreparedPatch prep;
+        std::vector<uint32_t> picked;
+        layout::PatchRecord& r = m->record;
+        PatchScratch& sc = scratch.local();
+        fit_patch(interior, s.cone, candidates, c.params.spectral, sc, prep, r.grid, picked);
+        build_blend_weights(interior, prep, c.params.spectral, {r.grid.nu, r.grid.nv}, sc,
+                            r.weight);
+        r.id = id;
+        r.frame = prep.frame;
+        r.interior = prep.interior;
+        r.extended = prep.extended;
+        r.spacing = prep.spacing;
+        r.cone = s.cone;
+        r.sda_rms = prep.sda_rms;
+        r.interior_ranges = {{s.begin, s.count}};
+        r.overlap_ids.reserve(picked.size());
+        for (uint32_t k : picked) r.overlap_ids.push_back(candidate_ids[k]);
+        r.neighbours = s.neighbours;
+        return m;
+      },
+      [&](const Made& m) {
+        writer->append(m.record);
+        overlap_total += m.record.overlap_ids.size();
+        progress.advance(1);
+        const uint32_t done = m.id + 1;
+        c.hooks.step("records", done);
+        const PatchSummary& s = patches[m.id];
+        if (done < count && (ends_unit(s.begin, s.count, per_unit) || interrupt_signal()))
+          checkpoint(done);
+        throw_if_interrupted();
+      });
+  writer->commit();
+  progress.finish();
+  report.overlap_points = overlap_total;
+  if (c.journal) c.journal->record_done("records");
+}
+
+// ---- filter ----------------------------------------------------------------------------------
+FilterReport phase_filter(Ctx& c, const std::string& output, const spectral::FilterChain& chain,
+                          bool ascii, PhaseReport* pr) {
+  layout::PatchRecordReader records(job_file(c.dir, "patches.rec"));
+  store::ReaderOptions ro;
+  ro.cache_bytes = c.plan.chunk_cache;
+  store::StoreReader pts(job_file(c.dir, "points.store"), ro);
+  if (records.file_id() != pts.store_id())
+    throw Error(c.dir + ": patches.rec does not belong to points.store (different ids)");
+  const uint32_t count = records.count();
+
+  // A patch's filtered surface, with the ids of the points its overlap took in.
+  struct Surface {
+    blend::PatchSurface surface;
+    std::vector<uint64_t> overlap_ids;
+  };
+  detail::LruCache<Surface> surfaces(c.plan.surface_cache);
+  auto make_surface = [&](uint32_t id) {
+    auto s = std::make_shared<Surface>();
+    layout::PatchRecord r;
+    records.read(id, r);
+    thread_local spectral::Spectrum spectrum;
+    spectral::FftEngine::instance().forward(r.grid, spectrum, c.params.spectral.boundary);
+    filtered_surface(prepared_from(r), spectrum, r.weight, chain, s->surface);
+    s->overlap_ids = std::move(r.overlap_ids);
+    return std::shared_ptr<const Surface>(std::move(s));
+  };
+  auto surface_bytes = [](const Surface& s) {
+    return sizeof(Surface) + 4 * (s.surface.height.h.capacity() + s.surface.weight.h.capacity()) +
+           8 * s.overlap_ids.capacity();
+  };
+
+  io::WriteOptions wo;
+  wo.ascii = ascii;
+  wo.attributes = pts.attributes();
+  const bool resumable = c.journal != nullptr;
+  if (resumable) wo.temp_path = output + ".partial";
+  std::unique_ptr<io::PointWriter> writer;
+  FilterReport report;
+  report.points = pts.count();
+  report.patches = count;
+  uint32_t next = 0;
+  uint64_t unit = 0;
+  resume_phase(c, "filter", 3, [&](const std::string& blob, const JournalEntry& e) {
+    BlobReader r(blob, kTagFilter, job_file(c.dir, e.file));
+    const uint32_t n = r.u32();
+    const uint64_t refits = r.u64();
+    const std::string ws = r.str();
+    r.expect_end();
+    if (n > count) throw FormatError(job_file(c.dir, e.file) + ": more patches than the records");
+    writer = io::resume_point_writer(output, wo, pts.count(), ws);
+    next = n;
+    report.refitted_normals = refits;
+    unit = e.unit + 1;
+  });
+  if (!writer) {
+    if (resumable) remove_path(wo.temp_path);
+    writer = io::create_point_writer(output, wo, pts.count());
+  }
+  if (pr) {
+    pr->resumed_from = next;
+    pr->items = count;
+  }
+  auto checkpoint = [&](uint32_t done) {
+    if (!c.journal) return;
+    BlobWriter w(kTagFilter);
+    w.u32(done);
+    w.u64(report.refitted_normals);
+    w.str(writer->checkpoint());
+    c.journal->record("filter", unit++, w.finish());
+  };
+  struct Out {
+    uint32_t id = 0;
+    std::vector<Point> points;
+    uint64_t refits = 0;
+    uint64_t end = 0;  // store index after the patch's last point
+  };
+  Progress progress("filter", pts.count(), "points");
+  if (next > 0) {
+    layout::PatchRecord r;
+    records.read(next - 1, r);
+    const auto& last = r.interior_ranges.back();
+    progress.resume_from(last.begin + last.count);
+  }
+  const uint64_t per_unit = std::max<uint64_t>(1, c.params.unit_points);
+  ordered_stream<Out>(
+      next, count, c.plan.in_flight,
+      [&](uint32_t id) {
+        auto out = std::make_shared<Out>();
+        out->id = id;
+        auto home = surfaces.get(id, [&] { return make_surface(id); }, surface_bytes);
+        layout::PatchRecord r;
+        records.read(id, r);  // for the interior range and the neighbour list
+        std::vector<std::shared_ptr<const Surface>> nbs;
+        nbs.reserve(r.neighbours.size());
+        for (uint32_t nb : r.neighbours)
+          nbs.push_back(surfaces.get(nb, [&] { return make_surface(nb); }, surface_bytes));
+        for (const auto& range : r.interior_ranges)
+          read_range(pts, range.begin, range.count, out->points);
+        out->end = r.interior_ranges.back().begin + r.interior_ranges.back().count;
+        // Walk each neighbour's (ascending) overlap ids alongside the (ascending) interior ids.
+        std::vector<size_t> cursor(nbs.size(), 0);
+        std::vector<const blend::PatchSurface*> others;
+        size_t k = 0;
+        for (const auto& range : r.interior_ranges)
+          for (uint64_t g = range.begin; g < range.begin + range.count; ++g, ++k) {
+            others.clear();
+            for (size_t q = 0; q < nbs.size(); ++q) {
+              const auto& ids = nbs[q]->overlap_ids;
+              size_t& cur = cursor[q];
+              while (cur < ids.size() && ids[cur] < g) ++cur;
+              if (cur < ids.size() && ids[cur] == g) others.push_back(&nbs[q]->surface);
+            }
+            Point& p = out->points[k];
+            const Eigen::Vector3d x(p.p[0], p.p[1], p.p[2]);
+            const Eigen::Vector3d n0(p.n[0], p.n[1], p.n[2]);
+            blend::BlendedPoint b =
+                blend::blend_point(x, home->surface, others, c.params.spectral.blend);
+            const double sign = b.normal.dot(n0) < 0 ? -1.0 : 1.0;
+            for (int a = 0; a < 3; ++a) {
+              p.p[a] = b.position[a];
+              p.n[a] = static_cast<float>(sign * b.normal[a]);
+            }
+            out->refits += b.refitted;
+          }
+        return out;
+      },
+      [&](const Out& o) {
+        writer->write(o.points.data(), o.points.size());
+        report.refitted_normals += o.refits;
+        progress.advance(o.points.size());
+        const uint32_t done = o.id + 1;
+        c.hooks.step("filter", done);
+        const uint64_t begin = o.end - o.points.size();
+        if (done < count && (ends_unit(begin, o.points.size(), per_unit) || interrupt_signal()))
+          checkpoint(done);
+        throw_if_interrupted();
+      });
+  writer->commit();
+  progress.finish();
+  report.surfaces_computed = surfaces.made();
+  if (c.journal) c.journal->record_done("filter");
+  return report;
+}
+
+// ---- job directory ---------------------------------------------------------------------------
+bool looks_like_job(const std::string& dir) {
+  for (const char* f : {"job.json", "journal.log", "layout.json", "patches.rec", "lock"})
+    if (fs::exists(fs::path(dir) / f)) return true;
+  return false;
+}
+
+void clear_job_dir(const std::string& dir) {
+  std::error_code ec;
+  std::vector<fs::path> victims;
+  for (auto& e : fs::directory_iterator(dir, ec))
+    if (e.path().filename() != "lock") victims.push_back(e.path());
+  for (auto& p : victims) fs::remove_all(p, ec);
+}
+
+nlohmann::ordered_json job_json(const JobSpec& spec, const InputFingerprint& fp) {
+  nlohmann::ordered_json j;
+  j["format"] = "specstream-job";
+  j["version"] = 1;
+  nlohmann::ordered_json job;
+  job["input"] = fp.to_json();
+  job["layout"] = layout_params_json(spec.params);
+  if (!spec.output.empty()) {
+    std::error_code ec;
+    job["output"] = {{"path", fs::absolute(spec.output, ec).lexically_normal().string()},
+                     {"ascii", spec.ascii}};
+    job["filters"] = spec.filters;
+  }
+  j["job"] = job;
+  return j;
+}
+
+// Rough bytes each remaining phase leaves on disk per point (measured on generated scans:
+// stores ~13-20 B/point compressed, BSP partition files 56 B/point at the widest moment,
+// patch records ~25 B/point, binary PLY with normals 36 B/point).
+uint64_t disk_estimate(uint64_t points, const Journal& j, bool file_input, bool output) {
+  double per = 0;
+  if (file_input && !j.phase_done("import")) per += 20;
+  if (!j.phase_done("bsp")) per += 20 + 56;
+  if (!j.phase_done("layout")) per += 20;
+  if (!j.phase_done("records")) per += 30;
+  if (output && !j.phase_done("filter")) per += 40;
+  return static_cast<uint64_t>(per * double(points));
+}
+
+uint64_t free_bytes(const std::string& dir) {
+  struct statvfs sv;
+  if (::statvfs(dir.c_str(), &sv) != 0) return UINT64_MAX;
+  return uint64_t(sv.f_bavail) * sv.f_frsize;
+}
+
+// A guess at the point count before import (from the declared count, else the file size).
+uint64_t expected_points(const std::string& input) {
+  if (store::is_store(input)) return store::StoreReader(input).count();
+  try {
+    auto r = io::open_point_reader(input);
+    if (r->info().count) return *r->info().count;
+  } catch (const Error&) {
+  }
+  return fileio::file_size(input) / 24;
 }
 
 }  // namespace
@@ -247,278 +890,257 @@ bool is_job(const std::string& dir) {
   return fs::exists(job_file(dir, "layout.json")) && fs::exists(job_file(dir, "patches.rec"));
 }
 
-LayoutReport layout_job(const std::string& input_store, const std::string& job_dir,
-                        const EngineParams& params) {
+RunReport run_job(const JobSpec& spec) {
   const auto t_start = Clock::now();
-  PeakSampler sampler;
-  LayoutReport report;
-  const MemoryPlan plan = plan_memory(params.memory, worker_threads());
-  fileio::make_dirs(job_dir);
-  const std::string tmp = job_file(job_dir, "tmp");
-  fs::remove_all(tmp);
-  fileio::make_dirs(tmp);
-  const std::string bsp_store = job_file(job_dir, "bsp.store");
-  const std::string points_store = job_file(job_dir, "points.store");
-  const std::string records_path = job_file(job_dir, "patches.rec");
-  fs::remove(job_file(job_dir, "layout.json"));
+  detail::PeakSampler sampler;
+  RunReport rep;
+  if (spec.job_dir.empty()) throw UsageError("a job needs a job directory");
+  std::error_code ec;
+  if (fs::exists(spec.job_dir, ec) && !fs::is_directory(spec.job_dir, ec))
+    throw UsageError("--job " + spec.job_dir + " is a file, not a directory");
+  const bool existed = fs::exists(spec.job_dir, ec) && !fs::is_empty(spec.job_dir, ec);
+  if (existed && !looks_like_job(spec.job_dir))
+    throw UsageError("--job " + spec.job_dir +
+                     " is a directory that is not a specstream job; give a new or empty one");
+  fileio::make_dirs(spec.job_dir);
+  JobLock lock(spec.job_dir);
 
-  // 1. Out-of-core BSP into fixed-size blocks.
-  auto t0 = Clock::now();
-  bsp::BlockTree tree;
-  {
-    store::ReaderOptions ro;
-    ro.cache_bytes = std::min<uint64_t>(plan.chunk_cache, 64ull << 20);
-    store::StoreReader input(input_store, ro);
-    if (!(input.attributes() & kAttrNormal))
-      throw Error(input_store + ": the points have no normals; spectral processing needs a "
-                  "normal per point");
-    if (input.count() == 0) throw Error(input_store + ": the store holds no points");
-    bsp::BlockParams bp;
-    bp.block_points = params.block_points;
-    fs::remove_all(bsp_store);
-    tree = bsp::build_blocks(input, bsp_store, bp,
-                             std::max(plan.bsp_buffers, bsp::min_memory_bytes(input, bp)), tmp);
+  const InputFingerprint fp = fingerprint_input(spec.input);
+  const nlohmann::ordered_json wanted = job_json(spec, fp);
+  const std::string job_json_path = job_file(spec.job_dir, "job.json");
+  if (spec.mode == JobSpec::Mode::Force) clear_job_dir(spec.job_dir);
+  if (fs::exists(job_json_path)) {
+    nlohmann::json recorded;
+    try {
+      recorded = nlohmann::json::parse(read_file_bytes(job_json_path));
+    } catch (const nlohmann::json::exception& e) {
+      throw Error(job_json_path + ": damaged (" + e.what() +
+                  "); add --force to discard the job and start over");
+    }
+    auto diffs = job_differences(recorded.value("job", nlohmann::json::object()),
+                                 nlohmann::json(wanted["job"]));
+    if (!diffs.empty()) {
+      std::string msg = "job directory " + spec.job_dir + " holds a different job:";
+      for (const auto& d : diffs) msg += "\n  " + d;
+      msg += "\nadd --force to discard it and start over, or give another --job directory";
+      throw Error(msg);
+    }
+    rep.resumed = true;
+  } else {
+    if (spec.mode == JobSpec::Mode::Resume)
+      throw Error("nothing to resume: " + spec.job_dir + " holds no job (run without --resume)");
+    clear_job_dir(spec.job_dir);  // leftovers of a job that never got as far as job.json
+    write_file_atomic(job_json_path, wanted.dump(2) + "\n");
   }
-  bsp::write_block_tree(tree, job_file(job_dir, "blocks.bin"));
-  report.seconds_bsp = seconds_since(t0);
-  report.peak_private_bsp = sampler.peak();
-  report.points = tree.points;
-  report.blocks = tree.block_count();
+  remove_stale_temporaries(spec.job_dir);
 
-  // 2. Layout inside each block, points rewritten patch by patch.
-  std::vector<PatchSummary> patches;
-  std::vector<uint32_t> block_first_patch;
-  double spacing_sum = 0;
-  uint64_t spacing_n = 0;
-  {
-    // Blocks are read sequentially: two decoded chunks are all the cache this pass needs.
-    store::ReaderOptions ro;
-    ro.cache_bytes = std::min<uint64_t>(plan.chunk_cache, 2 * 65536 * sizeof(Point) + 4096);
-    // (bsp.store keeps the default 65,536-point chunks: it is read once, in order.)
-    store::StoreReader bsp_points(bsp_store, ro);
-    fs::remove_all(points_store);
-    store::WriterOptions wo;
-    wo.store_id = bsp_points.store_id() ^ 0x5bd1e9955bd1e995ull;
-    wo.batch_chunks = 1;  // compression runs behind the layout; a deeper queue only costs memory
-    // Small chunks: patches read a few thousand points at random places, and every decoded
-    // chunk a patch in flight holds counts against the budget whether the cache kept it or not.
-    wo.chunk_points = 16384;
-    store::StoreWriter writer(points_store, bsp_points.attributes(), wo);
-    std::vector<Point> block, ordered;
-    uint64_t written = 0;
-    for (uint32_t b = 0; b < tree.block_count(); ++b) {
-      const bsp::BlockNode& node = tree.block_node(b);
-      block.clear();
-      read_range(bsp_points, node.begin, node.count(), block);
-      layout::PatchLayout lay = layout::build_layout(block, params.spectral.layout);
-      report.seconds_clustering += lay.stats.seconds_clustering;
-      report.seconds_merging += lay.stats.seconds_merging + lay.stats.seconds_neighbours;
-      for (const auto& leaf : lay.leaves) {
-        spacing_sum += leaf.spacing;
-        ++spacing_n;
+  Journal journal(spec.job_dir);
+  if (journal.dropped_lines())
+    rep.notes.push_back("journal: a torn or damaged tail of " +
+                        std::to_string(journal.dropped_lines()) + " line(s) was cut off");
+  Ctx c;
+  c.dir = spec.job_dir;
+  c.params = spec.params;
+  c.plan = plan_memory(spec.params.memory, detail::worker_threads());
+  c.journal = &journal;
+  c.sampler = &sampler;
+  c.notes = &rep.notes;
+
+  const bool file_input = !store::is_store(spec.input);
+  const bool want_output = !spec.output.empty();
+  const std::string input_store = file_input ? job_file(c.dir, "input.store") : spec.input;
+
+  if (want_output && journal.phase_done("filter")) {
+    if (fs::exists(spec.output)) {
+      rep.already_complete = true;
+      rep.seconds = seconds_since(t_start);
+      rep.peak_private = sampler.stop();
+      return rep;
+    }
+    c.note("filter: " + spec.output + " is gone; writing it again");
+    journal.reset_from("filter", kPhases);
+  }
+
+  // On resume, re-check what earlier runs finished before building on it.
+  if (rep.resumed) {
+    auto store_ok = [&](const std::string& dir) {
+      try {
+        store::StoreReader s(dir);
+        auto v = s.verify();
+        if (v.ok()) return true;
+        c.note(dir + ": " + v.damaged.front().message);
+      } catch (const Error& e) {
+        c.note(e.what());
       }
-      block_first_patch.push_back(static_cast<uint32_t>(patches.size()));
-      const uint32_t base = static_cast<uint32_t>(patches.size());
-      for (const layout::Patch& p : lay.patches) {
-        ordered.clear();
-        for (uint32_t i : p.points) ordered.push_back(block[i]);
-        writer.append(ordered.data(), ordered.size());
-        PatchSummary s;
-        s.begin = written;
-        s.count = static_cast<uint32_t>(p.points.size());
-        s.block = b;
-        s.box = p.box;
-        s.cone = p.cone;
-        for (uint32_t nb : p.neighbours) s.neighbours.push_back(base + nb);
-        written += p.points.size();
-        patches.push_back(std::move(s));
+      return false;
+    };
+    if (journal.phase_done("records")) {
+      bool ok = false;
+      try {
+        ok = layout::PatchRecordReader(job_file(c.dir, "patches.rec")).verify().empty();
+      } catch (const Error& e) {
+        c.note(e.what());
+      }
+      if (!ok) {
+        c.note("records: patches.rec is damaged; the records are made again");
+        journal.reset_from("records", kPhases);
       }
     }
-    block_first_patch.push_back(static_cast<uint32_t>(patches.size()));
-    writer.commit();
+    if (journal.phase_done("layout") && !store_ok(job_file(c.dir, "points.store"))) {
+      c.note("layout: points.store is damaged; the layout is made again");
+      journal.reset_from("layout", kPhases);
+    }
+    if (journal.phase_done("bsp") && !journal.phase_done("layout") &&
+        !store_ok(job_file(c.dir, "bsp.store"))) {
+      c.note("bsp: bsp.store is missing or damaged; the BSP is built again");
+      journal.reset_from("bsp", kPhases);
+    }
+    if (!journal.phase_done("bsp") && file_input && journal.phase_done("import") &&
+        !store_ok(input_store)) {
+      c.note("import: input.store is damaged; the input is imported again");
+      journal.reset_from("import", kPhases);
+    }
   }
-  fs::remove_all(bsp_store);  // points.store holds the same points in the final order
-  report.patches = static_cast<uint32_t>(patches.size());
-  report.peak_private_clustering = sampler.peak();
 
-  // 3. Neighbours across block borders: patches of adjacent blocks whose boxes, grown by two
-  //    point spacings, touch.
-  t0 = Clock::now();
-  const double spacing = spacing_n ? spacing_sum / spacing_n : 0.0;
-  const double tol = 2.0 * spacing;
-  for (auto [a, b] : tree.adjacent_blocks(tol)) {
-    for (uint32_t i = block_first_patch[a]; i < block_first_patch[a + 1]; ++i)
-      for (uint32_t j = block_first_patch[b]; j < block_first_patch[b + 1]; ++j)
-        if (boxes_touch(patches[i].box, patches[j].box, tol)) {
-          patches[i].neighbours.push_back(j);
-          patches[j].neighbours.push_back(i);
-          ++report.cross_block_pairs;
-        }
-  }
-  for (auto& p : patches) {
-    std::sort(p.neighbours.begin(), p.neighbours.end());
-    p.neighbours.erase(std::unique(p.neighbours.begin(), p.neighbours.end()), p.neighbours.end());
-  }
-  report.seconds_neighbours = seconds_since(t0);
-
-  // 4. Patch records: SDA and blending function per patch, in a flow graph, written in order.
-  t0 = Clock::now();
+  // Disk needed for what is left, against what is free.
   {
-    store::ReaderOptions ro;
-    ro.cache_bytes = plan.chunk_cache;
-    store::StoreReader pts(points_store, ro);
-    layout::PatchRecordWriter writer(records_path, pts.store_id());
-    tbb::enumerable_thread_specific<PatchScratch> scratch;
-    struct Made {
-      uint32_t id = 0;
-      layout::PatchRecord record;
-    };
-    std::atomic<uint64_t> overlap_total{0};
-    ordered_stream<Made>(
-        report.patches, plan.in_flight,
-        [&](uint32_t id) {
-          auto m = std::make_shared<Made>();
-          m->id = id;
-          const PatchSummary& s = patches[id];
-          std::vector<Point> interior, candidates;
-          std::vector<uint64_t> candidate_ids;
-          read_range(pts, s.begin, s.count, interior);
-          for (uint32_t nb : s.neighbours) {
-            const size_t before = candidates.size();
-            read_range(pts, patches[nb].begin, patches[nb].count, candidates);
-            for (size_t k = before; k < candidates.size(); ++k)
-              candidate_ids.push_back(patches[nb].begin + (k - before));
-          }
-          PreparedPatch prep;
-          std::vector<uint32_t> picked;
-          layout::PatchRecord& r = m->record;
-          PatchScratch& sc = scratch.local();
-          fit_patch(interior, s.cone, candidates, params.spectral, sc, prep, r.grid, picked);
-          build_blend_weights(interior, prep, params.spectral, {r.grid.nu, r.grid.nv}, sc, r.weight);
-          r.id = id;
-          r.frame = prep.frame;
-          r.interior = prep.interior;
-          r.extended = prep.extended;
-          r.spacing = prep.spacing;
-          r.cone = s.cone;
-          r.sda_rms = prep.sda_rms;
-          r.interior_ranges = {{s.begin, s.count}};
-          r.overlap_ids.reserve(picked.size());
-          for (uint32_t k : picked) r.overlap_ids.push_back(candidate_ids[k]);
-          r.neighbours = s.neighbours;
-          overlap_total += picked.size();
-          return m;
-        },
-        [&](const Made& m) { writer.append(m.record); });
-    writer.commit();
-    report.overlap_points = overlap_total.load();
+    const uint64_t n = expected_points(journal.phase_done("import") || !file_input ? input_store
+                                                                                   : spec.input);
+    rep.disk_needed = disk_estimate(n, journal, file_input, want_output);
+    rep.disk_free = free_bytes(c.dir);
+    if (rep.disk_needed > rep.disk_free)
+      throw Error("not enough disk space in " + c.dir + ": the job needs about " +
+                  std::to_string(rep.disk_needed >> 20) + " MiB more, " +
+                  std::to_string(rep.disk_free >> 20) + " MiB are free");
   }
-  report.seconds_records = seconds_since(t0);
 
-  const std::string text = layout_params_json(params).dump(2) + "\n";
-  fileio::AtomicFile lj(job_file(job_dir, "layout.json"));
-  lj.write(text.data(), text.size());
-  lj.commit();
-  fs::remove_all(tmp);
-  report.peak_private = sampler.stop();
-  report.disk_bytes = dir_bytes(job_dir);
-  report.seconds_total = seconds_since(t_start);
-  return report;
+  auto phase = [&](const std::string& name) -> PhaseReport& {
+    rep.phases.push_back(PhaseReport{});
+    rep.phases.back().name = name;
+    return rep.phases.back();
+  };
+
+  // 1. import
+  if (file_input) {
+    PhaseReport& pr = phase("import");
+    if (journal.phase_done("import")) {
+      pr.skipped = true;
+    } else if (!journal.units("import").size() && store::is_store(input_store)) {
+      journal.record_done("import");  // committed just before a kill
+      pr.skipped = true;
+    } else {
+      const auto t0 = Clock::now();
+      rep.dropped_points = phase_import(c, spec.input, input_store, pr);
+      pr.seconds = seconds_since(t0);
+    }
+  }
+  throw_if_interrupted();
+
+  // 2. BSP blocks
+  bsp::BlockTree tree;
+  {
+    PhaseReport& pr = phase("bsp");
+    if (journal.phase_done("bsp")) {
+      pr.skipped = true;
+      tree = bsp::read_block_tree(job_file(c.dir, "blocks.bin"));
+    } else {
+      const auto t0 = Clock::now();
+      tree = phase_bsp(c, input_store, rep.layout);
+      pr.seconds = seconds_since(t0);
+      rep.layout.seconds_bsp = pr.seconds;
+      rep.layout.peak_private_bsp = sampler.peak();
+    }
+    pr.items = 1;
+    rep.layout.points = tree.points;
+    rep.layout.blocks = tree.block_count();
+  }
+  throw_if_interrupted();
+
+  // 3. layout inside blocks
+  LayoutState st;
+  {
+    PhaseReport& pr = phase("layout");
+    if (journal.phase_done("layout")) {
+      pr.skipped = true;
+      pr.items = tree.block_count();
+      st = load_summaries(c.dir, tree.block_count());
+    } else {
+      const auto t0 = Clock::now();
+      st = phase_layout(c, tree, rep.layout, pr);
+      pr.seconds = seconds_since(t0);
+      rep.layout.peak_private_clustering = sampler.peak();
+    }
+  }
+  const auto t_nb = Clock::now();
+  rep.layout.cross_block_pairs = link_blocks(tree, st);
+  rep.layout.seconds_neighbours = seconds_since(t_nb);
+  rep.layout.patches = static_cast<uint32_t>(st.patches.size());
+  throw_if_interrupted();
+
+  // 4. patch records
+  {
+    PhaseReport& pr = phase("records");
+    if (journal.phase_done("records")) {
+      pr.skipped = true;
+      pr.items = rep.layout.patches;
+    } else {
+      const auto t0 = Clock::now();
+      phase_records(c, st, rep.layout, pr);
+      pr.seconds = seconds_since(t0);
+      rep.layout.seconds_records = pr.seconds;
+    }
+  }
+  st = LayoutState();  // the summaries are not needed any more
+  if (!fs::exists(job_file(c.dir, "layout.json")))
+    write_file_atomic(job_file(c.dir, "layout.json"), layout_params_json(c.params).dump(2) + "\n");
+  throw_if_interrupted();
+
+  // 5. filter
+  if (want_output) {
+    PhaseReport& pr = phase("filter");
+    const auto t0 = Clock::now();
+    rep.filter = phase_filter(c, spec.output, spec.chain, spec.ascii, &pr);
+    pr.seconds = seconds_since(t0);
+    rep.filter.seconds = pr.seconds;
+    if (file_input) remove_path(input_store);  // the job keeps points.store for re-filtering
+  }
+  rep.layout.disk_bytes = dir_bytes(c.dir);
+  rep.peak_private = sampler.stop();
+  rep.filter.peak_private = rep.peak_private;
+  rep.layout.peak_private = rep.peak_private;
+  rep.seconds = seconds_since(t_start);
+  rep.layout.seconds_total = 0;
+  for (const auto& p : rep.phases)
+    if (p.name != "filter" && p.name != "import") rep.layout.seconds_total += p.seconds;
+  return rep;
+}
+
+LayoutReport layout_job(const std::string& input_store, const std::string& job_dir,
+                        const EngineParams& params) {
+  JobSpec spec;
+  spec.input = input_store;
+  spec.job_dir = job_dir;
+  spec.params = params;
+  spec.mode = JobSpec::Mode::Force;  // `layout` always lays out anew
+  RunReport r = run_job(spec);
+  r.layout.seconds_total = r.seconds;
+  r.layout.peak_private = r.peak_private;
+  return r.layout;
 }
 
 FilterReport filter_job(const std::string& job_dir, const std::string& output,
                         const spectral::FilterChain& chain, const EngineParams& params,
                         bool ascii) {
   const auto t_start = Clock::now();
-  PeakSampler sampler;
+  detail::PeakSampler sampler;
   if (!is_job(job_dir))
     throw Error("'" + job_dir + "' is not a laid-out job directory (run `specstream layout` first)");
-  const MemoryPlan plan = plan_memory(params.memory, worker_threads());
-  layout::PatchRecordReader records(job_file(job_dir, "patches.rec"));
-  store::ReaderOptions ro;
-  ro.cache_bytes = plan.chunk_cache;
-  store::StoreReader pts(job_file(job_dir, "points.store"), ro);
-  if (records.file_id() != pts.store_id())
-    throw Error(job_dir + ": patches.rec does not belong to points.store (different ids)");
-
-  // A patch's filtered surface, with the ids of the points its overlap took in.
-  struct Surface {
-    blend::PatchSurface surface;
-    std::vector<uint64_t> overlap_ids;
-  };
-  LruCache<Surface> surfaces(plan.surface_cache);
-  auto make_surface = [&](uint32_t id) {
-    auto s = std::make_shared<Surface>();
-    layout::PatchRecord r;
-    records.read(id, r);
-    thread_local spectral::Spectrum spectrum;
-    spectral::FftEngine::instance().forward(r.grid, spectrum, params.spectral.boundary);
-    filtered_surface(prepared_from(r), spectrum, r.weight, chain, s->surface);
-    s->overlap_ids = std::move(r.overlap_ids);
-    return std::shared_ptr<const Surface>(std::move(s));
-  };
-  auto surface_bytes = [](const Surface& s) {
-    return sizeof(Surface) + 4 * (s.surface.height.h.capacity() + s.surface.weight.h.capacity()) +
-           8 * s.overlap_ids.capacity();
-  };
-
-  io::WriteOptions wo;
-  wo.ascii = ascii;
-  wo.attributes = pts.attributes();
-  auto writer = io::create_point_writer(output, wo, pts.count());
-  struct Out {
-    uint32_t id = 0;
-    std::vector<Point> points;
-    uint64_t refits = 0;
-  };
-  FilterReport report;
-  report.points = pts.count();
-  report.patches = records.count();
-  ordered_stream<Out>(
-      records.count(), plan.in_flight,
-      [&](uint32_t id) {
-        auto out = std::make_shared<Out>();
-        out->id = id;
-        auto home = surfaces.get(id, [&] { return make_surface(id); }, surface_bytes);
-        layout::PatchRecord r;
-        records.read(id, r);  // for the interior range and the neighbour list
-        std::vector<std::shared_ptr<const Surface>> nbs;
-        nbs.reserve(r.neighbours.size());
-        for (uint32_t nb : r.neighbours)
-          nbs.push_back(surfaces.get(nb, [&] { return make_surface(nb); }, surface_bytes));
-        for (const auto& range : r.interior_ranges) read_range(pts, range.begin, range.count, out->points);
-        // Walk each neighbour's (ascending) overlap ids alongside the (ascending) interior ids.
-        std::vector<size_t> cursor(nbs.size(), 0);
-        std::vector<const blend::PatchSurface*> others;
-        size_t k = 0;
-        for (const auto& range : r.interior_ranges)
-          for (uint64_t g = range.begin; g < range.begin + range.count; ++g, ++k) {
-            others.clear();
-            for (size_t q = 0; q < nbs.size(); ++q) {
-              const auto& ids = nbs[q]->overlap_ids;
-              size_t& c = cursor[q];
-              while (c < ids.size() && ids[c] < g) ++c;
-              if (c < ids.size() && ids[c] == g) others.push_back(&nbs[q]->surface);
-            }
-            Point& p = out->points[k];
-            const Eigen::Vector3d x(p.p[0], p.p[1], p.p[2]);
-            const Eigen::Vector3d n0(p.n[0], p.n[1], p.n[2]);
-            blend::BlendedPoint b = blend::blend_point(x, home->surface, others, params.spectral.blend);
-            const double sign = b.normal.dot(n0) < 0 ? -1.0 : 1.0;
-            for (int a = 0; a < 3; ++a) {
-              p.p[a] = b.position[a];
-              p.n[a] = static_cast<float>(sign * b.normal[a]);
-            }
-            out->refits += b.refitted;
-          }
-        return out;
-      },
-      [&](const Out& o) {
-        writer->write(o.points.data(), o.points.size());
-        report.refitted_normals += o.refits;
-      });
-  writer->commit();
-  report.surfaces_computed = surfaces.made();
+  Ctx c;
+  c.dir = job_dir;
+  c.params = params;
+  c.plan = plan_memory(params.memory, detail::worker_threads());
+  c.sampler = &sampler;
+  FilterReport report = phase_filter(c, output, chain, ascii, nullptr);
   report.peak_private = sampler.stop();
   report.seconds = seconds_since(t_start);
   return report;

@@ -1,68 +1,138 @@
-// `specstream run IN OUT --filter SPEC`: import, out-of-core layout and filtering in one go.
+// `specstream run IN OUT --filter SPEC`: import, out-of-core layout and filtering in one go,
+// as a resumable job (a job directory with a journal; see pipeline/engine.hpp).
+#include <cstdio>
 #include <filesystem>
 
 #include "command.hpp"
+#include "specstream/core/interrupt.hpp"
 #include "specstream/core/units.hpp"
-#include "specstream/io/point_stream.hpp"
-#include "specstream/store/store.hpp"
 #include "support.hpp"
 
 namespace specstream::cli {
-
-pipeline::LayoutReport layout_and_report(const std::string& store, const std::string& job,
-                                         const pipeline::EngineParams& engine);
-
 namespace {
 
 struct RunOptions {
   std::string input, output, job, memory, report;
   std::vector<std::string> filters;
-  bool ascii = false;
+  bool ascii = false, resume = false, force = false;
   pipeline::EngineParams engine;
 };
 
+nlohmann::ordered_json report_json(const RunOptions& o, const pipeline::JobSpec& spec,
+                                   const pipeline::RunReport& r) {
+  nlohmann::ordered_json j;
+  j["command"] = "run";
+  j["version"] = SPECSTREAM_VERSION;
+  j["input"] = o.input;
+  j["output"] = o.output;
+  j["job"] = spec.job_dir;
+  j["filters"] = spec.filters;
+  j["resumed"] = r.resumed;
+  j["already_complete"] = r.already_complete;
+  nlohmann::ordered_json phases = nlohmann::ordered_json::array();
+  for (const auto& p : r.phases)
+    phases.push_back({{"phase", p.name},
+                      {"skipped", p.skipped},
+                      {"items", p.items},
+                      {"resumed_from", p.resumed_from},
+                      {"seconds", p.seconds}});
+  j["phases"] = phases;
+  j["notes"] = r.notes;
+  j["points"] = r.layout.points;
+  j["dropped_points"] = r.dropped_points;
+  j["blocks"] = r.layout.blocks;
+  j["patches"] = r.layout.patches;
+  j["cross_block_neighbour_pairs"] = r.layout.cross_block_pairs;
+  j["seconds"] = {{"bsp", r.layout.seconds_bsp},
+                  {"clustering", r.layout.seconds_clustering},
+                  {"patch_merging", r.layout.seconds_merging},
+                  {"neighbours", r.layout.seconds_neighbours},
+                  {"sda_and_records", r.layout.seconds_records},
+                  {"filter", r.filter.seconds},
+                  {"total", r.seconds}};
+  j["points_per_second"] = r.seconds > 0 ? r.layout.points / r.seconds : 0.0;
+  j["refitted_normals"] = r.filter.refitted_normals;
+  j["peak_private_memory_bytes"] = r.peak_private;
+  j["memory_budget_bytes"] = spec.params.memory;
+  j["disk_needed_bytes"] = r.disk_needed;
+  j["disk_free_bytes"] = r.disk_free;
+  j["job_disk_bytes"] = r.layout.disk_bytes;
+  return j;
+}
+
 void run(const RunOptions& o) {
   ThreadLimit threads;
-  pipeline::EngineParams engine = o.engine;
-  apply_memory_option(o.memory, engine);
-  const std::string job = o.job.empty() ? o.output + ".job" : o.job;
-  fileio::make_dirs(job);
-  std::string store_dir = o.input;
-  if (!store::is_store(o.input)) {
-    // Import the file into the job directory first (streaming).
-    store_dir = (std::filesystem::path(job) / "input.store").string();
-    std::filesystem::remove_all(store_dir);
-    auto reader = io::open_point_reader(o.input);
-    store::StoreWriter writer(store_dir, reader->info().attributes);
-    std::vector<Point> batch(65536);
-    while (size_t n = reader->read(batch.data(), batch.size())) writer.append(batch.data(), n);
-    writer.commit();
-    if (reader->dropped_points())
-      note("warning: " + o.input + ": " + std::to_string(reader->dropped_points()) +
+  install_interrupt_handlers();
+  if (o.resume && o.force) throw UsageError("--resume and --force exclude each other");
+  pipeline::JobSpec spec;
+  spec.input = o.input;
+  spec.output = o.output;
+  spec.job_dir = o.job.empty() ? o.output + ".job" : o.job;
+  spec.params = o.engine;
+  apply_memory_option(o.memory, spec.params);
+  spec.filters = o.filters.empty() ? std::vector<std::string>{"gaussian"} : o.filters;
+  spec.chain = spectral::FilterChain(parse_filters(o.filters));
+  spec.ascii = o.ascii;
+  spec.mode = o.force    ? pipeline::JobSpec::Mode::Force
+              : o.resume ? pipeline::JobSpec::Mode::Resume
+                         : pipeline::JobSpec::Mode::Continue;
+  const pipeline::RunReport r = pipeline::run_job(spec);
+  for (const auto& n : r.notes) note("note: " + n);
+  if (r.already_complete) {
+    note("run: the job in " + spec.job_dir + " is already complete; " + o.output +
+         " is its output (add --force to run it again)");
+  } else {
+    std::string line = r.resumed ? "run (resumed):" : "run:";
+    char buf[160];
+    for (const auto& p : r.phases) {
+      if (p.skipped)
+        std::snprintf(buf, sizeof buf, " %s done before;", p.name.c_str());
+      else if (p.resumed_from)
+        std::snprintf(buf, sizeof buf, " %s %.2f s (from %llu of %llu);", p.name.c_str(),
+                      p.seconds, static_cast<unsigned long long>(p.resumed_from),
+                      static_cast<unsigned long long>(p.items));
+      else
+        std::snprintf(buf, sizeof buf, " %s %.2f s;", p.name.c_str(), p.seconds);
+      line += buf;
+    }
+    std::snprintf(buf, sizeof buf, " %llu points, %u patches in %.2f s; peak private memory ",
+                  static_cast<unsigned long long>(r.layout.points), r.layout.patches, r.seconds);
+    note(line + buf + format_bytes(r.peak_private) + " (budget " +
+         format_bytes(spec.params.memory) + ")");
+    if (r.dropped_points)
+      note("warning: " + o.input + ": " + std::to_string(r.dropped_points) +
            " invalid points were skipped");
   }
-  layout_and_report(store_dir, job, engine);
-  const auto specs = parse_filters(o.filters);
-  auto r = pipeline::filter_job(job, o.output, spectral::FilterChain(specs), engine, o.ascii);
-  note("filter: " + std::to_string(r.points) + " points, " + std::to_string(r.patches) +
-       " patches in " + std::to_string(r.seconds) + " s; peak private memory " +
-       format_bytes(r.peak_private));
+  if (!o.report.empty()) write_report(o.report, report_json(o, spec, r));
 }
 
 CommandRegistration reg("run", 70, [](CLI::App& app) {
   auto o = std::make_shared<RunOptions>();
   auto* sub = app.add_subcommand(
-      "run", "Everything out of core: import, layout and filter a scan of any size");
+      "run", "Everything out of core as a resumable job: import, layout and filter a scan");
   sub->add_option("input", o->input, "Input point file or store")->required();
-  sub->add_option("output", o->output, "Output point file (.ply or .xyz)")->required();
+  sub->add_option("output", o->output, "Output point file (.ply, .xyz, .las or .store)")
+      ->required();
   sub->add_option("--job", o->job, "Job directory (default: OUTPUT.job)");
   sub->add_option("-f,--filter", o->filters, "Filter, repeatable (default: gaussian)");
   sub->add_flag("--ascii", o->ascii, "Write ASCII PLY");
+  sub->add_flag("--resume", o->resume,
+                "Continue the job in the job directory (an error if there is none); running "
+                "the same command again does the same");
+  sub->add_flag("--force", o->force, "Discard what the job directory holds and start over");
+  sub->add_option("--report", o->report, "Write a JSON run report here");
   add_layout_options(sub, o->engine, o->memory);
+  sub->add_option("--unit-points", o->engine.unit_points,
+                  "Points per journaled unit (checkpoint spacing; never changes the output)")
+      ->capture_default_str()
+      ->check(CLI::Range(uint64_t(1024), uint64_t(1) << 40));
   sub->footer(
+      "A killed or interrupted run (Ctrl-C, SIGTERM, a crash, a full disk) keeps its work in\n"
+      "the job directory: run the same command again, or add --resume, to continue.\n"
       "Examples:\n"
       "  specstream run scan.ply smooth.ply --filter gaussian --memory 1GiB\n"
-      "  specstream run huge.store out.ply --job huge.job --filter 'wiener:blur=1s'");
+      "  specstream run huge.store out.ply --job huge.job --filter 'wiener:blur=1s'\n"
+      "  specstream run huge.store out.ply --job huge.job --resume");
   sub->callback([o] { run(*o); });
 });
 

@@ -7,6 +7,7 @@
 
 #include "command.hpp"
 #include "specstream/core/error.hpp"
+#include "specstream/core/interrupt.hpp"
 
 namespace specstream::cli {
 
@@ -50,6 +51,9 @@ int main(int argc, char** argv) {
   } catch (const UsageError& e) {
     std::cerr << "specstream: " << e.what() << "\n";
     return 2;
+  } catch (const Interrupted& e) {
+    std::cerr << "specstream: " << e.what() << "\n";
+    return 128 + e.signal();
   } catch (const std::bad_alloc&) {
     std::cerr << "specstream: out of memory\n";
     return 1;

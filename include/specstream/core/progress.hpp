@@ -59,6 +59,11 @@ class Progress {
 
   uint64_t done() const { return done_.load(std::memory_order_relaxed); }
 
+  // A resumed phase: `n` units were done by earlier runs. They count towards the percentage
+  // and the totals, not towards the rate or the ETA, and the final line says how many there
+  // were. Call before any advance().
+  void resume_from(uint64_t n);
+
   // Where the output goes and how it looks; the defaults come from isatty(2). For tests.
   struct Style {
     bool terminal = false;
@@ -78,6 +83,7 @@ class Progress {
   Style style_;
   bool quiet_ = false;
   std::atomic<uint64_t> done_{0};
+  uint64_t before_ = 0;  // done by earlier runs (resume)
   std::atomic<uint64_t> next_check_{0};
   std::mutex mutex_;  // held by the one thread drawing
   Clock::time_point start_, last_draw_;

@@ -30,6 +30,9 @@ struct EngineParams {
   SpectralParams spectral;
   uint32_t block_points = 65536;   // points per BSP block (a layout parameter)
   uint64_t memory = 1ull << 30;    // budget for private memory (bytes)
+  // Points per journaled unit of a resumable run (import, records and output units; layout
+  // units are whole blocks, at least one). Checkpoint spacing only: never changes the output.
+  uint64_t unit_points = 1ull << 18;
 };
 
 // How the budget is shared out.
@@ -61,6 +64,52 @@ struct FilterReport {
   double seconds = 0;
   uint64_t peak_private = 0;
 };
+
+// ---- resumable jobs (`specstream run`, `specstream layout`) ------------------------------
+// A job directory holds job.json (input fingerprint + every parameter that decides the bytes
+// of the result), a lock, journal.log and ckpt/ (see job.hpp) beside the products of the
+// phases: import -> input.store, bsp -> bsp.store + blocks.bin, layout -> points.store (+ the
+// per-block patch summaries in layout/), records -> patches.rec, filter -> the output file.
+// Every phase journals units as it goes; a killed or interrupted run continues from the last
+// journaled unit of the phase it was in, re-checking the checksums of what it reuses.
+struct JobSpec {
+  std::string input;    // point file (imported first) or point store
+  std::string output;   // .ply / .xyz / .las / .store; empty = stop after the patch records
+  std::string job_dir;
+  std::vector<std::string> filters;  // the filter specs as given (recorded in job.json)
+  spectral::FilterChain chain;
+  bool ascii = false;
+  EngineParams params;
+  // Continue: start a new job, or continue the one the directory holds if it is the same job
+  // (refused, with what differs, if not). Resume: the same, but the directory must hold a job.
+  // Force: discard what the directory holds and start over.
+  enum class Mode { Continue, Resume, Force } mode = Mode::Continue;
+};
+
+struct PhaseReport {
+  std::string name;
+  bool skipped = false;        // done by an earlier run (checked, not redone)
+  uint64_t resumed_from = 0;   // items (points, blocks, patches) done by earlier runs
+  uint64_t items = 0;          // items of the phase in all
+  double seconds = 0;          // this run
+};
+
+struct RunReport {
+  bool resumed = false;          // the job directory held this job already
+  bool already_complete = false;
+  std::vector<PhaseReport> phases;
+  std::vector<std::string> notes;  // what a resume found: damaged checkpoints, redone phases
+  uint64_t dropped_points = 0;     // invalid input points the import skipped
+  LayoutReport layout;             // this run's share (counts are the job's)
+  FilterReport filter;
+  uint64_t disk_needed = 0, disk_free = 0;  // estimate for what is left, and free space
+  uint64_t peak_private = 0;
+  double seconds = 0;
+};
+
+// Runs (or continues) a whole job: import if the input is a file, BSP, layout, records,
+// then filtering into spec.output. Throws Interrupted on SIGINT/SIGTERM after journaling.
+RunReport run_job(const JobSpec& spec);
 
 // Builds the job directory from a point store with normals (replacing an earlier layout).
 LayoutReport layout_job(const std::string& input_store, const std::string& job_dir,

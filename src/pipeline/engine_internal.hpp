@@ -1,0 +1,173 @@
+// Pieces the engine's phases share: timing, the private-memory sampler, store range reads, the
+// bounded LRU cache and the ordered flow-graph stream. Internal to the pipeline module.
+#pragma once
+
+#include <tbb/flow_graph.h>
+#include <tbb/info.h>
+#include <tbb/task_arena.h>
+
+#include <algorithm>
+#include <atomic>
+#include <chrono>
+#include <condition_variable>
+#include <list>
+#include <memory>
+#include <mutex>
+#include <thread>
+#include <unordered_map>
+#include <vector>
+
+#include "specstream/core/memory.hpp"
+#include "specstream/geom/point.hpp"
+#include "specstream/store/store.hpp"
+
+namespace specstream::pipeline::detail {
+
+using Clock = std::chrono::steady_clock;
+inline double seconds_since(Clock::time_point t0) {
+  return std::chrono::duration<double>(Clock::now() - t0).count();
+}
+
+// Samples RssAnon (private memory, not mapped file pages) every few milliseconds and keeps the
+// largest value: the figure the memory budget is about.
+class PeakSampler {
+ public:
+  PeakSampler() : thread_([this] { run(); }) {}
+  ~PeakSampler() { stop(); }
+  uint64_t stop() {
+    {
+      std::lock_guard lock(mutex_);
+      done_ = true;
+    }
+    cv_.notify_all();
+    if (thread_.joinable()) thread_.join();
+    return peak_.load();
+  }
+  uint64_t peak() const { return peak_.load(); }
+
+ private:
+  void run() {
+    std::unique_lock lock(mutex_);
+    while (!done_) {
+      const uint64_t now = read_memory_use().rss_anon;
+      if (now > peak_.load()) peak_.store(now);
+      cv_.wait_for(lock, std::chrono::milliseconds(5));
+    }
+    const uint64_t now = read_memory_use().rss_anon;
+    if (now > peak_.load()) peak_.store(now);
+  }
+  std::mutex mutex_;
+  std::condition_variable cv_;
+  bool done_ = false;
+  std::atomic<uint64_t> peak_{0};
+  std::thread thread_;
+};
+
+// Appends points [begin, begin + count) of a store to `out`, chunk by chunk (chunks are full
+// but the last, so the chunk of point i is i / chunk_points).
+inline void read_range(const store::StoreReader& s, uint64_t begin, uint64_t count,
+                       std::vector<Point>& out) {
+  if (count == 0) return;
+  const uint64_t per = s.chunk_points();
+  uint64_t i = begin;
+  const uint64_t end = begin + count;
+  while (i < end) {
+    auto chunk = s.chunk(i / per);
+    const uint64_t first = chunk->first_point;
+    const uint64_t stop = std::min<uint64_t>(end, first + chunk->points.size());
+    out.insert(out.end(), chunk->points.begin() + (i - first),
+               chunk->points.begin() + (stop - first));
+    i = stop;
+  }
+}
+
+// A bounded LRU cache of shared values keyed by patch id; values are made outside the lock
+// (two threads may make the same one: the results are identical, one is kept).
+template <class Value>
+class LruCache {
+ public:
+  explicit LruCache(uint64_t capacity) : capacity_(capacity) {}
+  template <class Make, class Size>
+  std::shared_ptr<const Value> get(uint32_t key, Make&& make, Size&& size_of) {
+    {
+      std::lock_guard lock(mutex_);
+      auto it = map_.find(key);
+      if (it != map_.end()) {
+        order_.splice(order_.begin(), order_, it->second.where);
+        return it->second.value;
+      }
+    }
+    std::shared_ptr<const Value> v = make();
+    const uint64_t bytes = size_of(*v);
+    std::lock_guard lock(mutex_);
+    ++made_;
+    auto it = map_.find(key);
+    if (it != map_.end()) return it->second.value;
+    order_.push_front(key);
+    map_.emplace(key, Entry{v, bytes, order_.begin()});
+    bytes_ += bytes;
+    while (bytes_ > capacity_ && order_.size() > 1) {
+      const uint32_t victim = order_.back();
+      order_.pop_back();
+      auto vit = map_.find(victim);
+      bytes_ -= vit->second.bytes;
+      map_.erase(vit);
+    }
+    return v;
+  }
+  uint64_t made() const {
+    std::lock_guard lock(mutex_);
+    return made_;
+  }
+
+ private:
+  struct Entry {
+    std::shared_ptr<const Value> value;
+    uint64_t bytes;
+    std::list<uint32_t>::iterator where;
+  };
+  uint64_t capacity_;
+  mutable std::mutex mutex_;
+  std::list<uint32_t> order_;
+  std::unordered_map<uint32_t, Entry> map_;
+  uint64_t bytes_ = 0;
+  uint64_t made_ = 0;
+};
+
+inline int worker_threads() { return tbb::this_task_arena::max_concurrency(); }
+
+// Runs make(id) for ids first..count-1 in a flow graph (at most `in_flight` at once) and hands
+// the results to consume(result) serially in id order. An exception in either cancels the
+// graph and is rethrown here.
+template <class Result, class Make, class Consume>
+void ordered_stream(uint32_t first, uint32_t count, uint32_t in_flight, Make&& make,
+                    Consume&& consume) {
+  using namespace tbb::flow;
+  using Msg = std::shared_ptr<Result>;
+  if (first >= count) return;
+  graph g;
+  uint32_t next = first;
+  input_node<uint32_t> source(g, [&](tbb::flow_control& fc) -> uint32_t {
+    if (next >= count) {
+      fc.stop();
+      return 0;
+    }
+    return next++;
+  });
+  limiter_node<uint32_t> limiter(g, std::max<uint32_t>(1, in_flight));
+  function_node<uint32_t, Msg> work(g, unlimited, [&](uint32_t id) { return make(id); });
+  sequencer_node<Msg> order(g, [first](const Msg& m) { return size_t(m->id - first); });
+  function_node<Msg, continue_msg> sink(g, serial, [&](const Msg& m) {
+    consume(*m);
+    return continue_msg();
+  });
+  make_edge(source, limiter);
+  make_edge(limiter, work);
+  make_edge(work, order);
+  make_edge(order, sink);
+  make_edge(sink, limiter.decrementer());
+  source.activate();
+  g.wait_for_all();  // rethrows the first exception a body threw, after cancelling the graph
+}
+
+}  // namespace specstream::pipeline::detail
