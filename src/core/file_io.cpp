@@ -311,6 +311,7 @@ std::unique_ptr<AtomicFile> AtomicFile::reopen(std::string final_path, std::stri
   if (have > size) truncate_fd(f->fd_, size, tp);
   if (::lseek(f->fd_, static_cast<off_t>(size), SEEK_SET) < 0) throw IoError("seek", tp, errno);
   f->size_ = size;
+  f->dir_synced_ = true;  // it was found by name: its entry is already there
   f->abandoned_ = false;
   return f;
 }
@@ -320,6 +321,11 @@ uint64_t AtomicFile::checkpoint() {
     throw Error("cannot checkpoint '" + temp_path_ + "': the file is already closed");
   flush();
   fsync_fd(fd_, temp_path_);
+  if (!dir_synced_) {
+    const std::string dir = std::filesystem::path(temp_path_).parent_path().string();
+    fsync_dir(dir.empty() ? "." : dir);
+    dir_synced_ = true;
+  }
   return size_;
 }
 

@@ -76,7 +76,14 @@ class LasWriter final : public PointWriter {
     if (failed_) throw Error("cannot checkpoint '" + path + "': an earlier write failed");
     try {
       if (!memory_.empty()) spill();
-      if (spool_fd_ >= 0) fileio::fsync_fd(spool_fd_, spool_name_);
+      if (spool_fd_ >= 0) {
+        fileio::fsync_fd(spool_fd_, spool_name_);
+        if (!spool_dir_synced_) {  // the spool's name must survive a power loss too
+          const size_t slash = spool_name_.find_last_of('/');
+          fileio::fsync_dir(slash == std::string::npos ? "." : spool_name_.substr(0, slash + 1));
+          spool_dir_synced_ = true;
+        }
+      }
       fileio::StateOut o;
       o.put<uint64_t>(fingerprint());
       o.put<uint64_t>(written_);
@@ -283,6 +290,7 @@ class LasWriter final : public PointWriter {
   std::string spool_name_;
   bool spool_named_ = false;  // the spool exists under spool_name_ (ours to remove)
   bool abandoned_ = false;
+  bool spool_dir_synced_ = false;
   double lo_[3] = {HUGE_VAL, HUGE_VAL, HUGE_VAL}, hi_[3] = {-HUGE_VAL, -HUGE_VAL, -HUGE_VAL};
   double scale_ = 1e-9;
 };

@@ -76,6 +76,7 @@ struct StoreWriter::Impl {
   bool committed = false;
   bool failed = false;
   bool abandoned = false;
+  bool temp_dir_synced = false;
   uint64_t appended = 0;
   // Owned by the (single) background batch task while one is in flight.
   std::vector<ChunkInfo> chunks;
@@ -358,6 +359,12 @@ std::string StoreWriter::checkpoint() {
   try {
     m.drain_full();
     const uint64_t durable = m.points_file->checkpoint();
+    if (!m.temp_dir_synced) {
+      // The temporary directory's own entry, so that the whole of it survives a power loss.
+      const std::string parent = fs::path(m.temp_dir).parent_path().string();
+      fileio::fsync_dir(parent.empty() ? "." : parent);
+      m.temp_dir_synced = true;
+    }
     const std::vector<Point>& pending = m.batches[m.current].slots[0].points;
     fileio::StateOut o;
     o.put<uint32_t>(m.attributes);
@@ -481,6 +488,7 @@ std::unique_ptr<StoreWriter> StoreWriter::resume(std::string dir, const std::str
     }
     fileio::close_fd(fd);
   }
+  m.temp_dir_synced = true;
   m.abandoned = false;
   return w;
 }

@@ -78,7 +78,8 @@ class AtomicFile {
   void pwrite(const void* data, size_t n, uint64_t offset);
   uint64_t size() const { return size_; }
   void commit();  // flush, fsync, rename to the final name, fsync the directory
-  // Flushes the buffer and fsyncs the temporary; returns its size, the durable length a job
+  // Flushes the buffer and fsyncs the temporary (and, the first time, its directory, so the
+  // temporary's name survives a power loss too); returns its size, the durable length a job
   // journals and later passes to reopen().
   uint64_t checkpoint();
   // Closes the file and forgets the temporary WITHOUT removing it: what a killed process
@@ -98,6 +99,7 @@ class AtomicFile {
   uint64_t size_ = 0;
   bool committed_ = false;
   bool abandoned_ = false;
+  bool dir_synced_ = false;  // the temporary's directory entry is durable (first checkpoint)
 };
 
 // ---- checkpoint state blobs ---------------------------------------------------------------

@@ -71,7 +71,7 @@ struct WriteOptions {
   std::vector<std::string> comments;  // written as PLY `comment` lines / `#` lines in XYZ
   // Temporary name the file (or, for a .store, directory) is written under before commit();
   // empty = the default "<path>.tmp.<pid>". A resumable job passes a fixed name.
-  std::string temp_path;
+  std::string temp_path = {};
 };
 
 class PointWriter {

@@ -74,7 +74,7 @@ struct WriterOptions {
   uint32_t batch_chunks = 0;
   // Temporary directory the store is written into; empty = "<dir>.tmp.<pid>". A resumable
   // job passes a fixed name so a later process finds it again (StoreWriter::resume).
-  std::string temp_dir;
+  std::string temp_dir = {};
 };
 
 struct WriteSummary {
