@@ -40,6 +40,7 @@ constexpr uint32_t kTagLayout = 0x5459414c;   // "LAYT"
 constexpr uint32_t kTagSummary = 0x4d555350;  // "PSUM"
 constexpr uint32_t kTagRecords = 0x53434552;  // "RECS"
 constexpr uint32_t kTagFilter = 0x544c4946;   // "FILT"
+constexpr uint32_t kTagLayoutDone = 0x44594c4c;  // "LLYD"
 const std::vector<std::string> kPhases = {"import", "bsp", "layout", "records", "filter"};
 
 std::string job_file(const std::string& job, const std::string& name) {
@@ -382,6 +383,21 @@ LayoutState load_summaries(const std::string& dir, uint32_t blocks) {
   return s;
 }
 
+// The layout of a finished layout phase: the summaries and the spacing of its done blob.
+LayoutState load_layout_state(const std::string& dir, const Journal& journal, uint32_t blocks) {
+  LayoutState st = load_summaries(dir, blocks);
+  const JournalEntry* done = nullptr;
+  for (const auto& e : journal.entries())
+    if (e.phase == "layout" && e.unit == kPhaseDone) done = &e;
+  auto blob = done ? journal.load(*done) : std::nullopt;
+  if (!blob) throw FormatError(job_file(dir, "ckpt/layout-done.bin") + ": missing or damaged");
+  BlobReader r(*blob, kTagLayoutDone, job_file(dir, done->file));
+  st.spacing_sum = r.f64();
+  st.spacing_n = r.u64();
+  r.expect_end();
+  return st;
+}
+
 uint32_t blocks_in_flight(const EngineParams& p) {
   // A block in flight holds its points twice (as read, and in patch order) plus the layout's
   // own arrays: about 200 bytes a point.
@@ -529,7 +545,14 @@ LayoutState phase_layout(Ctx& c, const bsp::BlockTree& tree, LayoutReport& repor
   writer->commit();
   progress.finish();
   st.block_first_patch.push_back(static_cast<uint32_t>(st.patches.size()));
-  if (c.journal) c.journal->record_done("layout");
+  if (c.journal) {
+    // What the later phases need of the layout besides the summaries: the mean spacing that
+    // decides the cross-block neighbour tolerance.
+    BlobWriter w(kTagLayoutDone);
+    w.f64(st.spacing_sum);
+    w.u64(st.spacing_n);
+    c.journal->record_done("layout", w.finish());
+  }
   remove_path(bsp_store);  // points.store holds the same points in the final order
   return st;
 }
@@ -986,6 +1009,23 @@ RunReport run_job(const JobSpec& spec) {
         journal.reset_from("records", kPhases);
       }
     }
+    if (journal.phase_done("layout")) {
+      try {
+        load_layout_state(c.dir, journal,
+                          bsp::read_block_tree(job_file(c.dir, "blocks.bin")).block_count());
+      } catch (const Error& e) {
+        c.note(std::string(e.what()) + "; the layout is made again");
+        journal.reset_from("layout", kPhases);
+      }
+    }
+    if (journal.phase_done("bsp")) {
+      try {
+        bsp::read_block_tree(job_file(c.dir, "blocks.bin"));
+      } catch (const Error& e) {
+        c.note(std::string(e.what()) + "; the BSP is built again");
+        journal.reset_from("bsp", kPhases);
+      }
+    }
     if (journal.phase_done("layout") && !store_ok(job_file(c.dir, "points.store"))) {
       c.note("layout: points.store is damaged; the layout is made again");
       journal.reset_from("layout", kPhases);
@@ -1063,7 +1103,7 @@ RunReport run_job(const JobSpec& spec) {
     if (journal.phase_done("layout")) {
       pr.skipped = true;
       pr.items = tree.block_count();
-      st = load_summaries(c.dir, tree.block_count());
+      st = load_layout_state(c.dir, journal, tree.block_count());
     } else {
       const auto t0 = Clock::now();
       st = phase_layout(c, tree, rep.layout, pr);

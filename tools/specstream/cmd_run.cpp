@@ -5,6 +5,7 @@
 
 #include "command.hpp"
 #include "specstream/core/interrupt.hpp"
+#include "specstream/core/progress.hpp"
 #include "specstream/core/units.hpp"
 #include "support.hpp"
 
@@ -62,6 +63,7 @@ nlohmann::ordered_json report_json(const RunOptions& o, const pipeline::JobSpec&
 
 void run(const RunOptions& o) {
   ThreadLimit threads;
+  set_progress_quiet(global_options().quiet);
   install_interrupt_handlers();
   if (o.resume && o.force) throw UsageError("--resume and --force exclude each other");
   pipeline::JobSpec spec;
