@@ -38,6 +38,7 @@
 #include "specstream/core/file_io.hpp"
 #include "specstream/core/memory.hpp"
 #include "specstream/core/units.hpp"
+#include "specstream/io/scans.hpp"
 
 namespace specstream::normals {
 namespace {
@@ -1077,6 +1078,78 @@ OutOfCoreStats estimate_normals_store(const std::string& input_store,
   st.peak_private = std::max(st.peak_private, bsp_peak);
   st.seconds_total = since(t_start);
   return st;
+}
+
+HintImport import_with_scan_hints(io::PointReader& reader, const std::string& store_dir,
+                                  const store::WriterOptions& options, bool scan_hints) {
+  HintImport r;
+  const io::ScanSource* scans = scan_hints ? io::scan_source(reader) : nullptr;
+  r.attributes = reader.info().attributes | (scans ? uint32_t(kAttrNormal) : 0u);
+  store::StoreWriter writer(store_dir, r.attributes, options);
+  std::vector<Point> batch(1 << 16);
+  size_t scan = 0;
+  while (size_t n = reader.read(batch.data(), batch.size())) {
+    if (scans) {
+      const std::vector<io::ScanOrigin>& list = scans->scans();
+      for (size_t i = 0; i < n; ++i) {
+        const uint64_t g = r.points + i;
+        while (scan < list.size() && list[scan].first_point + list[scan].points <= g) ++scan;
+        if (scan >= list.size() || g < list[scan].first_point)
+          throw Error("scan list of " + reader.info().format + " does not cover point " +
+                      std::to_string(g));
+        Point& q = batch[i];
+        double v[3], l2 = 0;
+        for (int a = 0; a < 3; ++a) {
+          v[a] = list[scan].position[a] - q.p[a];
+          l2 += v[a] * v[a];
+        }
+        const double l = std::sqrt(l2);
+        // A point at the scanner itself has no direction: +z (counted grazing later).
+        for (int a = 0; a < 3; ++a) q.n[a] = l > 0 ? static_cast<float>(v[a] / l) : (a == 2);
+      }
+    }
+    writer.append(batch.data(), n);
+    r.points += n;
+  }
+  if (scans)
+    for (const io::ScanOrigin& s : scans->scans()) r.scans += s.points > 0;
+  r.dropped = reader.dropped_points();
+  writer.commit();
+  return r;
+}
+
+std::array<double, 3> parse_viewpoint(const std::string& text) {
+  std::array<double, 3> v{};
+  size_t at = 0;
+  for (int a = 0; a < 3; ++a) {
+    const size_t comma = text.find(',', at);
+    const std::string part =
+        text.substr(at, comma == std::string::npos ? std::string::npos : comma - at);
+    char* end = nullptr;
+    v[a] = std::strtod(part.c_str(), &end);
+    if (part.empty() || end != part.c_str() + part.size() || !std::isfinite(v[a]) ||
+        (a < 2 && comma == std::string::npos) || (a == 2 && comma != std::string::npos))
+      throw UsageError("--viewpoint expects three finite numbers 'x,y,z', got '" + text + "'");
+    at = comma + 1;
+  }
+  return v;
+}
+
+std::string describe(const OutOfCoreStats& s, uint32_t k) {
+  const NormalStats& n = s.normals;
+  const double secs = s.seconds_total;
+  char line[640];
+  std::snprintf(line, sizeof line,
+                "normals: %llu points, k=%u: %llu oriented towards a viewpoint or scanner, %llu "
+                "by propagation (%llu components, %llu pieces in %u blocks, %llu flipped), %llu "
+                "unconfident, %llu degenerate; %.2f s (%.2f M points/s), peak private memory %s",
+                (unsigned long long)n.points, k, (unsigned long long)n.by_viewpoint,
+                (unsigned long long)n.by_propagation, (unsigned long long)n.components,
+                (unsigned long long)s.pieces, s.blocks, (unsigned long long)s.flipped_pieces,
+                (unsigned long long)n.unconfident, (unsigned long long)n.degenerate, secs,
+                secs > 0 ? double(n.points) / secs / 1e6 : 0.0,
+                format_bytes(s.peak_private).c_str());
+  return line;
 }
 
 }  // namespace specstream::normals

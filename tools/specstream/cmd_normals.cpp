@@ -1,10 +1,15 @@
 // `specstream normals IN OUT`: estimates and orients a normal per point of a raw scan (LAS,
-// PTX, XYZ, ...; normals already present are replaced) and writes the cloud with its normals.
-// PTX scanner positions orient each scan's normals towards its scanner; --viewpoint gives one
-// viewpoint for everything else; without either the orientation is propagated over the kNN
-// graph (normals/normals.hpp).
+// PTX, XYZ, ... or a store; normals already present are replaced) and writes the cloud with its
+// normals to a point file or a store. Out of core by default, in bounded memory
+// (normals/out_of_core.hpp; the output is then in BSP block order); --in-core keeps the input
+// order and holds everything in memory (normals/normals.hpp). PTX scanner positions orient each
+// scan's normals towards its scanner; --viewpoint gives one viewpoint; without either the
+// orientation is propagated over the kNN graph.
+#include <unistd.h>
+
 #include <chrono>
 #include <cstdio>
+#include <filesystem>
 
 #include "command.hpp"
 #include "specstream/core/error.hpp"
@@ -13,48 +18,37 @@
 #include "specstream/io/point_stream.hpp"
 #include "specstream/io/scans.hpp"
 #include "specstream/normals/normals.hpp"
+#include "specstream/normals/out_of_core.hpp"
 #include "specstream/store/store.hpp"
 #include "support.hpp"
 
 namespace specstream::cli {
 namespace {
 
+namespace fs = std::filesystem;
+
 struct NormalsOptions {
-  std::string input, output, viewpoint, report;
-  uint32_t k = 16, orient_k = 8;
+  std::string input, output, viewpoint, report, memory = "1GiB";
+  uint32_t k = normals::NormalParams{}.k, orient_k = 8, block_points = 65536;
   double radius = 0;
-  bool ascii = false, strict = false, no_scans = false;
+  bool ascii = false, strict = false, no_scans = false, in_core = false, keep = false,
+       force = false;
 };
 
-std::array<double, 3> parse_viewpoint(const std::string& text) {
-  std::array<double, 3> v{};
-  size_t at = 0;
-  for (int a = 0; a < 3; ++a) {
-    const size_t comma = text.find(',', at);
-    const std::string part = text.substr(at, comma == std::string::npos ? std::string::npos
-                                                                         : comma - at);
-    char* end = nullptr;
-    v[a] = std::strtod(part.c_str(), &end);
-    if (part.empty() || end != part.c_str() + part.size() || !std::isfinite(v[a]) ||
-        (a < 2 && comma == std::string::npos) || (a == 2 && comma != std::string::npos))
-      throw UsageError("--viewpoint expects three finite numbers 'x,y,z', got '" + text + "'");
-    at = comma + 1;
-  }
-  return v;
+bool is_store_path(const std::string& path) {
+  return store::is_store(path) ||
+         (path.size() > 6 && path.compare(path.size() - 6, 6, ".store") == 0);
 }
 
-void run_normals(const NormalsOptions& o) {
-  ThreadLimit threads;
+void run_in_core(const NormalsOptions& o) {
   using Clock = std::chrono::steady_clock;
   const auto t_start = Clock::now();
-  if (io::format_from_extension(o.output) == "las")
-    throw UsageError("cannot write '" + o.output + "': a LAS 1.2 file has no normal fields; "
-                     "write a .ply or .xyz file");
+  if (is_store_path(o.output)) throw UsageError("--in-core writes a point file, not a store");
   normals::NormalParams params;
   params.k = o.k;
   params.orient_k = o.orient_k;
   params.radius = o.radius;
-  if (!o.viewpoint.empty()) params.viewpoint = parse_viewpoint(o.viewpoint);
+  if (!o.viewpoint.empty()) params.viewpoint = normals::parse_viewpoint(o.viewpoint);
 
   // Read here rather than with load_points so a PTX file's scanner positions come along.
   std::vector<Point> pts;
@@ -141,13 +135,139 @@ void run_normals(const NormalsOptions& o) {
   }
 }
 
+// Out of core: a file is first streamed into a temporary store (PTX: with view directions to
+// the scanners as normals); the result store is the output, or is streamed into the file.
+void run_out_of_core(const NormalsOptions& o) {
+  using Clock = std::chrono::steady_clock;
+  const auto t_start = Clock::now();
+  normals::OutOfCoreParams p;
+  p.normals.k = o.k;
+  p.normals.orient_k = o.orient_k;
+  p.normals.radius = o.radius;
+  if (!o.viewpoint.empty()) p.normals.viewpoint = normals::parse_viewpoint(o.viewpoint);
+  p.block_points = o.block_points;
+  p.memory = parse_byte_size(o.memory);
+  p.replace_existing = o.force;
+  p.orient_like_input = o.keep;
+  const bool to_store = is_store_path(o.output);
+  const fs::path out_abs = fs::absolute(o.output);
+  const std::string work = (out_abs.parent_path() / ("." + out_abs.filename().string() +
+                                                     ".normals-tmp." + std::to_string(::getpid())))
+                               .string();
+  struct Cleanup {
+    std::string dir;
+    ~Cleanup() {
+      std::error_code ec;
+      fs::remove_all(dir, ec);
+    }
+  } cleanup{work};
+  fs::remove_all(work);
+  fs::create_directories(work);
+
+  std::string input_store = o.input;
+  uint64_t dropped = 0, scans = 0;
+  std::vector<std::string> comments;
+  if (!store::is_store(o.input)) {
+    io::ReadOptions ro;
+    ro.drop_invalid = !o.strict;
+    auto reader = io::open_point_reader(o.input, ro);
+    comments = reader->info().comments;
+    input_store = (fs::path(work) / "input.store").string();
+    const bool hints = !o.no_scans && o.viewpoint.empty() && !o.keep;
+    const normals::HintImport hi =
+        normals::import_with_scan_hints(*reader, input_store, store::WriterOptions{}, hints);
+    dropped = hi.dropped;
+    scans = hi.scans;
+    if (scans > 0) {
+      p.orient_like_input = true;
+      note(o.input + ": " + std::to_string(scans) +
+           " scans; normals oriented towards their scanner positions");
+    }
+    if (hi.points == 0) throw Error(o.input + ": no valid points");
+  }
+  if (dropped > 0)
+    note("warning: " + o.input + ": " + std::to_string(dropped) +
+         " points with non-finite coordinates were skipped");
+  p.temp_dir = work;
+  const std::string result = to_store ? o.output : (fs::path(work) / "result.store").string();
+  const normals::OutOfCoreStats st = normals::estimate_normals_store(input_store, result, p);
+  double t_write = 0;
+  if (!to_store) {
+    const auto t0 = Clock::now();
+    store::StoreReader r(result);
+    io::WriteOptions wo;
+    wo.ascii = o.ascii;
+    wo.attributes = r.attributes();
+    wo.comments = comments;
+    auto writer = io::create_point_writer(o.output, wo, r.count());
+    r.for_each_chunk([&](const store::ChunkView& v) { writer->write(v.points, v.size); });
+    writer->commit();
+    t_write = std::chrono::duration<double>(Clock::now() - t0).count();
+  }
+  const double total = std::chrono::duration<double>(Clock::now() - t_start).count();
+  note(normals::describe(st, o.k));
+  if (!o.report.empty()) {
+    const normals::NormalStats& n = st.normals;
+    nlohmann::ordered_json r;
+    r["command"] = "normals";
+    r["input"] = o.input;
+    r["output"] = o.output;
+    r["out_of_core"] = true;
+    r["points"] = n.points;
+    r["k"] = o.k;
+    r["radius"] = o.radius;
+    r["memory_bytes"] = p.memory;
+    r["block_points"] = o.block_points;
+    r["scans"] = scans;
+    r["oriented_by_viewpoint"] = n.by_viewpoint;
+    r["oriented_by_propagation"] = n.by_propagation;
+    r["components"] = n.components;
+    r["minor_component_points"] = n.minor_component_points;
+    r["unconfident"] = n.unconfident;
+    r["degenerate"] = n.degenerate;
+    r["blocks"] = st.blocks;
+    r["pieces"] = st.pieces;
+    r["flipped_pieces"] = st.flipped_pieces;
+    r["unconfident_pieces"] = st.unconfident_pieces;
+    r["cross_block_edges"] = st.cross_edges;
+    r["halo_width"] = st.halo_width;
+    r["halo_points"] = st.halo_points;
+    r["widened_blocks"] = st.widened_blocks;
+    r["brute_force_points"] = st.brute_force_points;
+    r["seconds"] = {{"bsp", st.seconds_bsp},     {"estimate", st.seconds_estimate},
+                    {"orient", st.seconds_orient}, {"write", st.seconds_write + t_write},
+                    {"total", total}};
+    r["points_per_second"] = total > 0 ? double(n.points) / total : 0.0;
+    r["peak_private_bytes"] = st.peak_private;
+    r["peak_rss_bytes"] = read_memory_use().peak_rss;
+    write_report(o.report, r);
+  }
+}
+
+void run_normals(const NormalsOptions& o) {
+  ThreadLimit threads;
+  if (io::format_from_extension(o.output) == "las")
+    throw UsageError("cannot write '" + o.output + "': a LAS 1.2 file has no normal fields; "
+                     "write a .ply or .xyz file or a store");
+  if (!is_store_path(o.output) && io::format_from_extension(o.output).empty())
+    throw UsageError("cannot tell the format of '" + o.output +
+                     "': give a .ply or .xyz file, or a .store directory");
+  if (o.in_core)
+    run_in_core(o);
+  else
+    run_out_of_core(o);
+}
+
 CommandRegistration reg("normals", 25, [](CLI::App& app) {
   auto o = std::make_shared<NormalsOptions>();
   auto* sub = app.add_subcommand(
       "normals", "Estimate and orient a normal per point of a raw scan (LAS, PTX, XYZ, ...)");
   sub->add_option("input", o->input, "Input point file or store")->required()->check(CLI::ExistingPath);
-  sub->add_option("output", o->output, "Output point file (.ply, .xyz, ...)")->required();
-  sub->add_option("--k", o->k, "Neighbours of the plane fit (default 16)")->check(CLI::Range(3, 256));
+  sub->add_option("output", o->output, "Output point file (.ply, .xyz) or store (.store)")
+      ->required();
+  sub->add_option("--k", o->k, "Neighbours of the plane fit")
+      ->capture_default_str()
+      ->check(CLI::Range(3, 256));
   sub->add_option("--radius", o->radius,
                   "Only neighbours within this distance, in model units (default 0: kNN only)")
       ->check(CLI::NonNegativeNumber);
@@ -158,11 +278,23 @@ CommandRegistration reg("normals", 25, [](CLI::App& app) {
                   "Orient normals towards x,y,z (points of PTX scans use their scanner)");
   sub->add_flag("--ignore-scans", o->no_scans,
                 "Do not use PTX scanner positions; orient by --viewpoint or propagation");
+  sub->add_flag("--keep-orientation", o->keep,
+                "Orient every estimate like the input's own normal (which must be present)");
+  sub->add_option("--memory", o->memory, "Memory budget, e.g. 512MiB (default 1GiB)");
+  sub->add_option("--block-points", o->block_points,
+                  "Points per BSP block out of core (default 65536; normals do not depend on "
+                  "it, the propagated orientation may)")
+      ->check(CLI::Range(1024u, 1u << 24));
+  sub->add_flag("--in-core", o->in_core,
+                "All in memory, output in input order (no BSP); for small clouds");
+  sub->add_flag("--force", o->force, "Replace an existing output store");
   sub->add_option("--report", o->report, "Write a JSON report here");
   sub->add_flag("--ascii", o->ascii, "Write ascii PLY instead of binary");
   sub->add_flag("--strict", o->strict, "Fail on the first invalid point instead of skipping it");
-  sub->footer("Example:\n  specstream normals site.ptx site.ply --k 24\n"
-              "  specstream normals scan.las scan.ply --viewpoint 0,0,100");
+  sub->footer("Examples:\n  specstream normals site.ptx site.ply\n"
+              "  specstream normals scan.las scan.ply --viewpoint 0,0,100 --memory 512MiB\n"
+              "  specstream normals raw.store withnormals.store --k 32\n"
+              "Out of core (default) the points come out in BSP block order.");
   sub->callback([o] { run_normals(*o); });
 });
 

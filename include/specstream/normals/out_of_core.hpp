@@ -34,7 +34,10 @@
 #include <cstdint>
 #include <string>
 
+#include <array>
+
 #include "specstream/bsp/block_tree.hpp"
+#include "specstream/io/point_stream.hpp"
 #include "specstream/normals/normals.hpp"
 #include "specstream/store/store.hpp"
 
@@ -88,5 +91,24 @@ OutOfCoreStats estimate_normals_blocks(const store::StoreReader& bsp_store,
                                        const bsp::BlockTree& tree,
                                        const std::string& output_store,
                                        const OutOfCoreParams& params);
+
+// ---- for the commands -----------------------------------------------------------------------
+struct HintImport {
+  uint64_t points = 0, dropped = 0;
+  uint64_t scans = 0;      // scans whose points got view directions
+  uint32_t attributes = 0; // of the store written
+};
+// Streams `reader` into a new store at `store_dir`. With `scan_hints` and a reader that records
+// scanner positions (io::ScanSource: PTX), every point's normal is set to the unit direction
+// from the point to its scanner (and the store gets normals), so that orient_like_input turns
+// every estimate towards its scanner after the BSP has reordered the points.
+HintImport import_with_scan_hints(io::PointReader& reader, const std::string& store_dir,
+                                  const store::WriterOptions& options, bool scan_hints);
+
+// "x,y,z" -> three finite numbers; UsageError naming --viewpoint otherwise.
+std::array<double, 3> parse_viewpoint(const std::string& text);
+
+// One line: points, k, how they were oriented, unconfident, blocks, time, rate, peak memory.
+std::string describe(const OutOfCoreStats& stats, uint32_t k);
 
 }  // namespace specstream::normals
