@@ -14,6 +14,9 @@ struct MergeInput {
   std::span<const Eigen::Vector3d> positions_in_order;
   std::span<const LeafPatch> leaves;
   std::span<const uint32_t> nb_offsets, nb;  // leaf graph (CSR)
+  // First leaf id of each merge block after the first (ascending; empty: one block). Blocks
+  // are contiguous leaf ranges: BSP subtrees.
+  std::span<const uint32_t> block_starts;
 };
 
 struct MergeStats {

@@ -57,6 +57,35 @@ double spacing_of(const bsp::BspTree& t, uint32_t node) {
   return std::sqrt(area / double(nd.count()));
 }
 
+// First leaf of every merge block but the first: the maximal BSP subtrees of at most
+// `block_points` points (a leaf larger than that is a block of its own), in leaf order.
+std::vector<uint32_t> merge_block_starts(const bsp::BspTree& t, std::span<const LeafPatch> leaves,
+                                         uint32_t block_points) {
+  std::vector<uint32_t> starts;
+  if (block_points == 0 || t.nodes.empty() || t.nodes[0].count() <= block_points) return starts;
+  std::vector<uint32_t> begins;  // point offsets where blocks start
+  std::vector<int32_t> stack{0};
+  while (!stack.empty()) {
+    const int32_t v = stack.back();
+    stack.pop_back();
+    const bsp::BspNode& nd = t.nodes[v];
+    if (nd.count() <= block_points || nd.is_leaf()) {
+      begins.push_back(nd.begin);
+      continue;
+    }
+    stack.push_back(nd.right);
+    stack.push_back(nd.left);
+  }
+  std::sort(begins.begin(), begins.end());
+  for (uint32_t b : begins) {
+    if (b == 0) continue;
+    const auto it = std::lower_bound(leaves.begin(), leaves.end(), b,
+                                     [](const LeafPatch& lp, uint32_t x) { return lp.begin < x; });
+    starts.push_back(uint32_t(it - leaves.begin()));
+  }
+  return starts;
+}
+
 }  // namespace
 
 PatchLayout build_layout(std::span<const Point> points, const LayoutParams& params) {
@@ -154,8 +183,10 @@ PatchLayout build_layout(std::span<const Point> points, const LayoutParams& para
 
   // 3. Merging.
   t0 = Clock::now();
+  const std::vector<uint32_t> block_starts =
+      merge_block_starts(tree, out.leaves, params.merge_block_points);
   detail::MergeInput mi{nrm_ord, pos_ord, out.leaves, out.leaf_neighbour_offsets,
-                        out.leaf_neighbours};
+                        out.leaf_neighbours, block_starts};
   detail::MergeStats ms;
   const std::vector<uint32_t> root_of = detail::merge_patches(mi, params, ms);
   out.stats.merges = ms.merges;

@@ -5,8 +5,23 @@
 // the version stamps of both patches at evaluation time; an entry whose stamps are outdated is
 // skipped when popped. Only pairs whose union satisfies every condition are pushed: the cone
 // and the caps are monotone under union, so a pair that fails once can never pass later and
-// is dropped for good. The merge loop is serial (its order is the result); the evaluation of
-// the pairs around a merged patch runs in parallel and is pushed in neighbour order.
+// is dropped for good.
+//
+// Merging runs in two phases so that it parallelises without depending on the thread count:
+//  1. Inside every merge block (a BSP subtree of a fixed number of points, given by the
+//     caller) the greedy loop runs on the block's own leaf graph, blocks in parallel. Blocks
+//     share no leaves and see no edge leaving them, so they touch disjoint state.
+//  2. The greedy loop runs once more over the whole leaf graph, starting from the phase-1
+//     patches: it merges across block borders (where phase 1 left fragments) until no pair
+//     is feasible. Most phase-1 patches are already near the caps, so this phase is short.
+// Each loop is serial (its order is the result); evaluations of the pairs around a merged
+// patch may run in parallel and are pushed in neighbour order.
+//
+// Per-evaluation cost is kept to O(leaves of the pair + neighbours): the union cone is found
+// from the two support sets, growing a subset by its worst outside normal, and leaves whose
+// own normal ball lies inside the current ball are not scanned; the number of boundary leaves
+// a merge makes interior is read from a per-leaf "only outside patch" id kept up to date by
+// the merges.
 #include <tbb/blocked_range.h>
 #include <tbb/parallel_for.h>
 
@@ -24,11 +39,14 @@ using Support = std::array<Eigen::Vector3d, 4>;
 const Support kNoSupport{Eigen::Vector3d::Zero(), Eigen::Vector3d::Zero(),
                          Eigen::Vector3d::Zero(), Eigen::Vector3d::Zero()};
 
+// sole_[l]: no outside neighbour leaf / outside neighbours in more than one patch.
+constexpr uint32_t kInterior = UINT32_MAX;
+constexpr uint32_t kSeveral = UINT32_MAX - 1;
+
 struct PatchState {
   uint32_t count = 0;
   uint32_t version = 0;
   bool alive = true;
-  uint32_t boundary = 0;  // B(P): leaves with a neighbour leaf outside P
   Eigen::Vector3d sum = Eigen::Vector3d::Zero();
   Eigen::Vector3d centre = Eigen::Vector3d::Zero();
   Box3 box;
@@ -60,6 +78,7 @@ struct Scratch {
   geom::MiniballSolver solver;
   std::vector<Eigen::Vector3d> buf;
   std::vector<uint32_t> first;
+  std::vector<Evaluation> around;
 };
 
 Scratch& scratch() {
@@ -72,12 +91,140 @@ class Merger {
   Merger(const MergeInput& in, const LayoutParams& p) : in_(in), p_(p) {}
 
   std::vector<uint32_t> run(MergeStats& stats) {
+    const uint32_t n = nleaves();
     init();
-    // Evaluate every leaf pair in parallel; the heap is then built from them in pair order.
+    // Blocks: [starts[b], starts[b + 1]) in leaf ids; one block if the caller gave none.
+    std::vector<uint32_t> starts(in_.block_starts.begin(), in_.block_starts.end());
+    if (starts.empty() || starts.front() != 0) starts.insert(starts.begin(), 0);
+    starts.push_back(n);
+    const size_t nblocks = starts.size() - 1;
+    block_.resize(n);
+    for (size_t b = 0; b < nblocks; ++b)
+      for (uint32_t l = starts[b]; l < starts[b + 1]; ++l) block_[l] = uint32_t(b);
+
+    if (nblocks > 1) {
+      // Phase 1: blocks in parallel, each on its own part of the leaf graph.
+      restrict_ = true;
+      build_graph(0, n);
+      std::vector<MergeStats> block_stats(nblocks);
+      tbb::parallel_for(tbb::blocked_range<size_t>(0, nblocks, 1), [&](const auto& r) {
+        for (size_t b = r.begin(); b != r.end(); ++b)
+          run_queue(starts[b], starts[b + 1], block_stats[b]);
+      });
+      for (const MergeStats& s : block_stats) {
+        stats.merges += s.merges;
+        stats.rejected += s.rejected;
+      }
+    }
+    // Phase 2 (the only phase for one block): the whole graph.
+    restrict_ = false;
+    build_graph(0, n);
+    run_queue(0, n, stats);
+
+    std::vector<uint32_t> patch_of(n);
+    for (uint32_t l = 0; l < n; ++l) patch_of[l] = leaf_patch_[l];
+    return patch_of;
+  }
+
+ private:
+  uint32_t nleaves() const { return uint32_t(in_.leaves.size()); }
+
+  // Neighbour leaves of leaf l in the current view of the graph (phase 1: same block only).
+  template <class F>
+  void for_each_nb(uint32_t l, F&& f) const {
+    for (uint32_t k = in_.nb_offsets[l]; k < in_.nb_offsets[l + 1]; ++k) {
+      const uint32_t m = in_.nb[k];
+      if (restrict_ && block_[m] != block_[l]) continue;
+      f(m);
+    }
+  }
+
+  void init() {
+    const uint32_t n = nleaves();
+    st_.assign(n, PatchState{});
+    leaves_.assign(n, {});
+    nb_.assign(n, {});
+    leaf_patch_.resize(n);
+    outside_.resize(n);
+    sole_.resize(n);
+    leaf_centre_.resize(n);
+    leaf_radius_.resize(n);
+    tbb::parallel_for(tbb::blocked_range<uint32_t>(0, n, 64), [&](const auto& r) {
+      Scratch& s = scratch();
+      for (uint32_t l = r.begin(); l != r.end(); ++l) {
+        const LeafPatch& lp = in_.leaves[l];
+        PatchState& ps = st_[l];
+        ps.count = lp.end - lp.begin;
+        for (uint32_t k = lp.begin; k < lp.end; ++k) ps.sum += in_.positions_in_order[k];
+        ps.centre = ps.sum / double(ps.count);
+        ps.box = lp.box;
+        const auto normals = in_.normals_in_order.subspan(lp.begin, ps.count);
+        const geom::Ball ball = s.solver.solve(normals);
+        ps.nsup = ball.support_size;
+        for (int q = 0; q < ps.nsup; ++q) ps.support[q] = normals[ball.support[q]];
+        ps.half = half_from_support(ball.centre, ps.support, ps.nsup);
+        // The leaf's ball as a bound for the union-cone check: the largest distance from its
+        // centre measured over the normals, padded for rounding.
+        double r2 = 0;
+        for (const auto& v : normals) r2 = std::max(r2, (v - ball.centre).squaredNorm());
+        leaf_centre_[l] = ball.centre;
+        leaf_radius_[l] = std::sqrt(r2) * (1 + 1e-12) + 1e-15;
+        leaf_patch_[l] = l;
+        leaves_[l] = {l};
+      }
+    });
+  }
+
+  // Patch neighbour lists, outside counts and sole ids of leaves [lo, hi) from the leaf graph
+  // in the current view and the current patches.
+  void build_graph(uint32_t lo, uint32_t hi) {
+    tbb::parallel_for(tbb::blocked_range<uint32_t>(lo, hi, 256), [&](const auto& r) {
+      for (uint32_t l = r.begin(); l != r.end(); ++l) {
+        uint32_t out = 0;
+        const uint32_t own = leaf_patch_[l];
+        for_each_nb(l, [&](uint32_t m) { out += leaf_patch_[m] != own; });
+        outside_[l] = out;
+        update_sole(l);
+      }
+    });
+    tbb::parallel_for(tbb::blocked_range<uint32_t>(lo, hi, 64), [&](const auto& r) {
+      for (uint32_t p = r.begin(); p != r.end(); ++p) {
+        std::vector<uint32_t>& v = nb_[p];
+        v.clear();
+        if (!st_[p].alive) continue;
+        for (uint32_t l : leaves_[p])
+          for_each_nb(l, [&](uint32_t m) {
+            if (leaf_patch_[m] != p) v.push_back(leaf_patch_[m]);
+          });
+        std::sort(v.begin(), v.end());
+        v.erase(std::unique(v.begin(), v.end()), v.end());
+      }
+    });
+  }
+
+  void update_sole(uint32_t l) {
+    if (outside_[l] == 0) {
+      sole_[l] = kInterior;
+      return;
+    }
+    const uint32_t own = leaf_patch_[l];
+    uint32_t sole = kInterior;
+    for_each_nb(l, [&](uint32_t m) {
+      const uint32_t q = leaf_patch_[m];
+      if (q == own || sole == kSeveral) return;
+      sole = (sole == kInterior || sole == q) ? q : kSeveral;
+    });
+    sole_[l] = sole;
+  }
+
+  // The greedy loop over the patches of leaves [lo, hi): all current neighbouring pairs are
+  // evaluated, then merged lowest Phi first until no feasible pair is left.
+  void run_queue(uint32_t lo, uint32_t hi, MergeStats& stats) {
     std::vector<std::pair<uint32_t, uint32_t>> pairs;
-    for (uint32_t a = 0; a < nleaves(); ++a)
-      for (uint32_t k = in_.nb_offsets[a]; k < in_.nb_offsets[a + 1]; ++k)
-        if (in_.nb[k] > a) pairs.emplace_back(a, in_.nb[k]);
+    for (uint32_t a = lo; a < hi; ++a)
+      if (st_[a].alive)
+        for (uint32_t b : nb_[a])
+          if (b > a) pairs.emplace_back(a, b);
     std::vector<Evaluation> evals(pairs.size());
     tbb::parallel_for(tbb::blocked_range<size_t>(0, pairs.size(), 32), [&](const auto& r) {
       for (size_t i = r.begin(); i != r.end(); ++i)
@@ -87,10 +234,12 @@ class Merger {
     heap.reserve(pairs.size());
     for (size_t i = 0; i < pairs.size(); ++i) {
       if (evals[i].ok)
-        heap.push_back({evals[i].phi, pairs[i].first, pairs[i].second, 0, 0});
+        heap.push_back({evals[i].phi, pairs[i].first, pairs[i].second, st_[pairs[i].first].version,
+                        st_[pairs[i].second].version});
       else
         ++stats.rejected;
     }
+    std::vector<Evaluation>().swap(evals);
     std::priority_queue<Entry, std::vector<Entry>, std::greater<Entry>> queue(
         std::greater<Entry>(), std::move(heap));
 
@@ -111,11 +260,11 @@ class Merger {
       // Re-evaluate every pair touching the merged patch.
       const std::vector<uint32_t>& nbs = nb_[e.a];
       around.assign(nbs.size(), Evaluation{});
-      auto eval_range = [&](size_t lo, size_t hi) {
-        for (size_t i = lo; i < hi; ++i) around[i] = evaluate(e.a, nbs[i]);
+      auto eval_range = [&](size_t lo2, size_t hi2) {
+        for (size_t i = lo2; i < hi2; ++i) around[i] = evaluate(e.a, nbs[i]);
       };
-      if (nbs.size() > 2 && st_[e.a].count > 1000) {
-        tbb::parallel_for(tbb::blocked_range<size_t>(0, nbs.size(), 1),
+      if (nbs.size() > 4 && st_[e.a].count > 1000) {
+        tbb::parallel_for(tbb::blocked_range<size_t>(0, nbs.size(), 2),
                           [&](const auto& r) { eval_range(r.begin(), r.end()); });
       } else {
         eval_range(0, nbs.size());
@@ -129,42 +278,6 @@ class Merger {
         queue.push({around[i].phi, x, y, st_[x].version, st_[y].version});
       }
     }
-    std::vector<uint32_t> patch_of(nleaves());
-    for (uint32_t l = 0; l < nleaves(); ++l) patch_of[l] = leaf_patch_[l];
-    return patch_of;
-  }
-
- private:
-  uint32_t nleaves() const { return uint32_t(in_.leaves.size()); }
-
-  void init() {
-    const uint32_t n = nleaves();
-    st_.assign(n, PatchState{});
-    leaves_.assign(n, {});
-    nb_.assign(n, {});
-    leaf_patch_.resize(n);
-    outside_.resize(n);
-    tbb::parallel_for(tbb::blocked_range<uint32_t>(0, n, 64), [&](const auto& r) {
-      Scratch& s = scratch();
-      for (uint32_t l = r.begin(); l != r.end(); ++l) {
-        const LeafPatch& lp = in_.leaves[l];
-        PatchState& ps = st_[l];
-        ps.count = lp.end - lp.begin;
-        for (uint32_t k = lp.begin; k < lp.end; ++k) ps.sum += in_.positions_in_order[k];
-        ps.centre = ps.sum / double(ps.count);
-        ps.box = lp.box;
-        const auto normals = in_.normals_in_order.subspan(lp.begin, ps.count);
-        const geom::Ball ball = s.solver.solve(normals);
-        ps.nsup = ball.support_size;
-        for (int q = 0; q < ps.nsup; ++q) ps.support[q] = normals[ball.support[q]];
-        ps.half = half_from_support(ball.centre, ps.support, ps.nsup);
-        leaf_patch_[l] = l;
-        leaves_[l] = {l};
-        nb_[l].assign(in_.nb.begin() + in_.nb_offsets[l], in_.nb.begin() + in_.nb_offsets[l + 1]);
-        outside_[l] = uint32_t(nb_[l].size());
-        ps.boundary = outside_[l] > 0 ? 1 : 0;
-      }
-    });
   }
 
   // Every support point lies on the ball's sphere and every other normal inside it; for unit
@@ -180,17 +293,11 @@ class Merger {
     return std::acos(std::clamp(min_dot, -1.0, 1.0));
   }
 
-  // Leaves of patch `p` that would become interior when merged with patch `o`.
+  // Leaves of patch `p` that would become interior when merged with patch `o`: those whose
+  // outside neighbours all lie in `o`.
   uint32_t becoming_interior(uint32_t p, uint32_t o) const {
     uint32_t d = 0;
-    for (uint32_t l : leaves_[p]) {
-      const uint32_t out = outside_[l];
-      if (out == 0) continue;
-      uint32_t into_o = 0;
-      for (uint32_t k = in_.nb_offsets[l]; k < in_.nb_offsets[l + 1]; ++k)
-        if (leaf_patch_[in_.nb[k]] == o) ++into_o;
-      if (into_o == out) ++d;
-    }
+    for (uint32_t l : leaves_[p]) d += sole_[l] == o;
     return d;
   }
 
@@ -198,6 +305,33 @@ class Merger {
     double e = 0;
     for (uint32_t k : nb_[p]) e += (st_[p].centre - st_[k].centre).norm();
     return e;
+  }
+
+  static constexpr size_t kMaxSubset = 64;
+
+  // The normal of patches i and j farthest outside `ball` (by more than a relative 1e-12), or
+  // null. A leaf whose own ball lies inside `ball` holds no such normal and is skipped, which
+  // leaves the answer unchanged.
+  const Eigen::Vector3d* worst_outside(uint32_t i, uint32_t j, const geom::Ball& ball) const {
+    const double tol = 1e-12 * (1 + ball.squared_radius);
+    const double r_ball = std::sqrt(ball.squared_radius);
+    double worst = tol;
+    const Eigen::Vector3d* violator = nullptr;
+    for (uint32_t pid : {i, j})
+      for (uint32_t l : leaves_[pid]) {
+        const double reach = (leaf_centre_[l] - ball.centre).norm() + leaf_radius_[l];
+        if (reach <= r_ball || reach * reach <= ball.squared_radius + 0.5 * tol) continue;
+        const LeafPatch& lp = in_.leaves[l];
+        for (uint32_t k = lp.begin; k < lp.end; ++k) {
+          const double e = (in_.normals_in_order[k] - ball.centre).squaredNorm() -
+                           ball.squared_radius;
+          if (e > worst) {
+            worst = e;
+            violator = &in_.normals_in_order[k];
+          }
+        }
+      }
+    return violator;
   }
 
   Evaluation evaluate(uint32_t i, uint32_t j) const {
@@ -210,41 +344,33 @@ class Merger {
     box.add(Q.box);
     if (p_.max_patch_extent > 0 && box.diagonal() > p_.max_patch_extent) return ev;
 
-    // Union cone, exactly. Fast path: the ball of the two support sets (<= 8 points) is the
-    // union's ball whenever it already holds every normal of both patches, which one in-place
-    // pass over their leaf ranges confirms. Otherwise the normals are gathered and solved with
-    // the supports and the worst violator tried first.
+    // Union cone, exactly: the smallest ball of the normals of both patches. Start from the
+    // ball of the two support sets (<= 8 points) and add the worst outside normal until the
+    // ball of the growing subset holds every normal; that ball is then the union's (a subset's
+    // ball holding the whole set is the set's ball). Past kMaxSubset points (never seen in
+    // practice) the normals are gathered and solved directly, with the subset in front.
     Scratch& s = scratch();
     s.buf.clear();
-    s.first.clear();
     for (int q = 0; q < P.nsup; ++q) s.buf.push_back(P.support[q]);
     for (int q = 0; q < Q.nsup; ++q) s.buf.push_back(Q.support[q]);
-    geom::Ball ball = s.solver.solve(s.buf);
-    const double tol = 1e-12 * (1 + ball.squared_radius);
-    double worst = tol;
-    const Eigen::Vector3d* violator = nullptr;
-    for (uint32_t pid : {i, j})
-      for (uint32_t l : leaves_[pid]) {
-        const LeafPatch& lp = in_.leaves[l];
-        for (uint32_t k = lp.begin; k < lp.end; ++k) {
-          const double e = (in_.normals_in_order[k] - ball.centre).squaredNorm() -
-                           ball.squared_radius;
-          if (e > worst) {
-            worst = e;
-            violator = &in_.normals_in_order[k];
-          }
-        }
-      }
-    if (violator) {
+    geom::Ball ball;
+    for (;;) {
+      ball = s.solver.solve(s.buf);
+      const Eigen::Vector3d* violator = worst_outside(i, j, ball);
+      if (!violator) break;
       s.buf.push_back(*violator);
-      for (uint32_t q = 0; q < s.buf.size(); ++q) s.first.push_back(q);
-      for (uint32_t pid : {i, j})
-        for (uint32_t l : leaves_[pid]) {
-          const LeafPatch& lp = in_.leaves[l];
-          s.buf.insert(s.buf.end(), in_.normals_in_order.begin() + lp.begin,
-                       in_.normals_in_order.begin() + lp.end);
-        }
-      ball = s.solver.solve(s.buf, s.first);
+      if (s.buf.size() > kMaxSubset) {
+        s.first.clear();
+        for (uint32_t q = 0; q < s.buf.size(); ++q) s.first.push_back(q);
+        for (uint32_t pid : {i, j})
+          for (uint32_t l : leaves_[pid]) {
+            const LeafPatch& lp = in_.leaves[l];
+            s.buf.insert(s.buf.end(), in_.normals_in_order.begin() + lp.begin,
+                         in_.normals_in_order.begin() + lp.end);
+          }
+        ball = s.solver.solve(s.buf, s.first);
+        break;
+      }
     }
     ev.nsup = ball.support_size;
     for (int q = 0; q < ev.nsup; ++q) ev.support[q] = s.buf[ball.support[q]];
@@ -291,24 +417,32 @@ class Merger {
   }
 
   void apply_merge(uint32_t i, uint32_t j, const Evaluation& ev) {
-    // Cross edges between the two patches no longer lead outside.
+    // Cross edges between the two patches no longer lead outside. The leaves whose set of
+    // outside patches changes are those of i and j next to the other patch, and the leaves of
+    // third patches next to j (they now see i instead); their sole ids are refreshed below.
+    std::vector<uint32_t>& touched = touched_;
+    touched.clear();
     for (uint32_t l : leaves_[j])
-      for (uint32_t k = in_.nb_offsets[l]; k < in_.nb_offsets[l + 1]; ++k) {
-        const uint32_t m = in_.nb[k];
-        if (leaf_patch_[m] == i) {
+      for_each_nb(l, [&](uint32_t m) {
+        const uint32_t q = leaf_patch_[m];
+        if (q == i) {
           --outside_[l];
           --outside_[m];
+          touched.push_back(l);
+          touched.push_back(m);
+        } else if (q != j) {
+          touched.push_back(m);
         }
-      }
+      });
     for (uint32_t l : leaves_[j]) leaf_patch_[l] = i;
+    for (uint32_t l : touched) update_sole(l);
+
     std::vector<uint32_t>& li = leaves_[i];
     std::vector<uint32_t>& lj = leaves_[j];
     if (li.size() < lj.size()) li.swap(lj);
     li.insert(li.end(), lj.begin(), lj.end());
     std::vector<uint32_t>().swap(lj);
     std::sort(li.begin(), li.end());
-    uint32_t boundary = 0;
-    for (uint32_t l : li) boundary += outside_[l] > 0 ? 1 : 0;
 
     // Neighbour sets: N(i) <- N(i) u N(j) \ {i, j}; j's neighbours now see i.
     std::vector<uint32_t> merged;
@@ -332,7 +466,6 @@ class Merger {
     A.half = ev.half;
     A.support = ev.support;
     A.nsup = ev.nsup;
-    A.boundary = boundary;
     ++A.version;
     B.alive = false;
     ++B.version;
@@ -340,10 +473,18 @@ class Merger {
 
   const MergeInput& in_;
   const LayoutParams& p_;
+  bool restrict_ = false;  // phase 1: edges between blocks are invisible
   std::vector<PatchState> st_;
   std::vector<std::vector<uint32_t>> leaves_, nb_;
-  std::vector<uint32_t> leaf_patch_, outside_;
+  std::vector<uint32_t> leaf_patch_, outside_, sole_, block_;
+  std::vector<Eigen::Vector3d> leaf_centre_;  // per leaf: ball of its normals (centre,
+  std::vector<double> leaf_radius_;           // radius bound)
+  // Scratch of apply_merge. Each phase-1 block runs serially in one task, but blocks run
+  // concurrently, so this must be per thread.
+  static thread_local std::vector<uint32_t> touched_;
 };
+
+thread_local std::vector<uint32_t> Merger::touched_;
 
 }  // namespace
 

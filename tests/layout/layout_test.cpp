@@ -180,6 +180,53 @@ TEST(Layout, DeterministicAcrossRunsAndThreadCounts) {
   check_layout(a, pts, p);
 }
 
+// Merging inside fixed-size BSP subtrees (in parallel) and then once more over everything:
+// every condition still holds, the layout does not depend on the thread count, the second
+// phase really merges across subtree borders, and the patch count stays close to that of one
+// serial merge over the whole block.
+TEST(Layout, BlockwiseMergingKeepsConditionsAndCrossesBlocks) {
+  const auto pts = samplers::sample_torus(80000, 1.0, 0.3, 31);
+  LayoutParams p;
+  p.merge_block_points = 16000;  // 8 blocks of 10000 points, 2.5 times the patch cap
+  PatchLayout a, b;
+  tbb::task_arena(1).execute([&] { a = build_layout(pts, p); });
+  tbb::task_arena(2).execute([&] { b = build_layout(pts, p); });
+  EXPECT_TRUE(same_layout(a, b));
+  check_layout(a, pts, p);
+  EXPECT_EQ(a.stats.merges + a.patches.size(), a.leaves.size());
+  // The merge blocks: maximal BSP subtrees of <= 16000 points (as build_layout makes them).
+  std::vector<uint32_t> block_of_point(a.bsp.order.size());
+  uint32_t nblocks = 0;
+  std::vector<int32_t> stack{0};
+  while (!stack.empty()) {
+    const auto& nd = a.bsp.nodes[stack.back()];
+    stack.pop_back();
+    if (nd.count() <= p.merge_block_points || nd.is_leaf()) {
+      for (uint32_t k = nd.begin; k < nd.end; ++k) block_of_point[k] = nblocks;
+      ++nblocks;
+    } else {
+      stack.push_back(nd.left);
+      stack.push_back(nd.right);
+    }
+  }
+  size_t crossing = 0;
+  for (const Patch& P : a.patches) {
+    std::set<uint32_t> blocks;
+    for (uint32_t l : P.leaves) blocks.insert(block_of_point[a.leaves[l].begin]);
+    crossing += blocks.size() > 1;
+  }
+  LayoutParams serial = p;
+  serial.merge_block_points = 0;
+  const PatchLayout c = build_layout(pts, serial);
+  check_layout(c, pts, serial);
+  std::printf("blockwise: %u blocks, %zu patches (%zu across block borders); one serial merge: "
+              "%zu patches\n", nblocks, a.patches.size(), crossing, c.patches.size());
+  EXPECT_GE(nblocks, 8u);
+  EXPECT_GT(crossing, 0u);
+  EXPECT_LE(double(a.patches.size()), 1.15 * double(c.patches.size()));
+  EXPECT_GE(double(a.patches.size()), 0.85 * double(c.patches.size()));
+}
+
 TEST(Layout, FlatRegionsGetLargerPatches) {
   const auto pts = samplers::sample_flat_and_bumpy(40000, 10);
   LayoutParams p;

@@ -110,8 +110,9 @@ TEST(Pipeline, GaussianDenoisesBumpyTorusAndKeepsBumps) {
   EXPECT_NEAR(amp_out / amp_truth, 1.0, 0.10);
 }
 
+// 200k points: large enough that merging runs in several blocks in parallel.
 TEST(Pipeline, OutputIsIdenticalForOneAndTwoThreads) {
-  auto pts = make(synth::Shape::kBumpyTorus, 40000, 0.002);
+  auto pts = make(synth::Shape::kBumpyTorus, 200000, 0.002);
   std::vector<Point> a, b;
   {
     tbb::global_control c(tbb::global_control::max_allowed_parallelism, 1);

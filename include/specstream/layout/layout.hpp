@@ -10,7 +10,8 @@
 //    (sort and sweep), with a tolerance of `neighbour_tolerance` local point spacings.
 // 3. Merging: a priority queue of neighbouring pairs ordered by
 //    Phi = Phi_Size * Phi_NC * Phi_B * Phi_Reg (lowest first) merges pairs whose union still
-//    satisfies the cone condition and the size / extent caps, until no pair is left.
+//    satisfies the cone condition and the size / extent caps, until no pair is left. It runs
+//    first inside fixed-size BSP subtrees in parallel, then over everything from their result.
 // See docs/layout.md for the terms, the choices made where the definition leaves room, and
 // the cost. Everything is deterministic: ties are broken by patch ids; threads only run
 // independent work whose results are combined in a fixed order.
@@ -40,6 +41,11 @@ struct LayoutParams {
   // Floor added to Phi_NC (radians) so pairs whose union does not widen the cone are still
   // ordered by the other three terms instead of all tying at Phi = 0.
   double nc_epsilon = 1e-3;
+  // Merging first runs inside BSP subtrees of at most this many points, in parallel, then once
+  // over the whole block from those patches (so patches still cross subtree borders). A fixed
+  // size, never derived from the thread count, keeps the layout independent of it.
+  // 0 = one serial merge over everything.
+  uint32_t merge_block_points = 1u << 17;
 };
 
 struct Patch {
