@@ -122,6 +122,8 @@ class Hooks {
   Hooks() {
     if (const char* t = std::getenv("SPECSTREAM_TRACE"); t && *t)
       fd_ = ::open(t, O_WRONLY | O_CREAT | O_CLOEXEC, 0644);
+    if (const char* t = std::getenv("SPECSTREAM_RESUME_LOG"); t && *t)
+      log_fd_ = ::open(t, O_WRONLY | O_CREAT | O_APPEND | O_CLOEXEC, 0644);
     if (const char* k = std::getenv("SPECSTREAM_KILL_AT"); k && *k) {
       std::string s(k);
       const size_t colon = s.find(':');
@@ -133,6 +135,14 @@ class Hooks {
   }
   ~Hooks() {
     if (fd_ >= 0) ::close(fd_);
+    if (log_fd_ >= 0) ::close(log_fd_);
+  }
+  // A phase starts (or continues) at item `from`: one line "<phase> <from>" appended to
+  // SPECSTREAM_RESUME_LOG, so a test can measure the work a kill cost.
+  void start(const std::string& phase, uint64_t from) {
+    if (log_fd_ < 0) return;
+    const std::string line = phase + " " + std::to_string(from) + "\n";
+    [[maybe_unused]] ssize_t w = ::write(log_fd_, line.data(), line.size());
   }
   void step(const std::string& phase, uint64_t items) {
     if (fd_ >= 0) {
@@ -148,7 +158,7 @@ class Hooks {
   }
 
  private:
-  int fd_ = -1;
+  int fd_ = -1, log_fd_ = -1;
   std::string kill_phase_;
   uint64_t kill_at_ = 0;
 };
@@ -218,6 +228,7 @@ uint64_t phase_import(Ctx& c, const std::string& input, const std::string& store
     remove_path(store_dir);
     writer = std::make_unique<store::StoreWriter>(store_dir, reader->info().attributes, wo);
   }
+  c.hooks.start("import", consumed);
   Progress progress("import", reader->info().count.value_or(0), "points");
   progress.resume_from(consumed);
   const uint64_t per_unit = std::max<uint64_t>(1, c.params.unit_points);
@@ -268,6 +279,7 @@ bsp::BlockTree phase_bsp(Ctx& c, const std::string& input_store, LayoutReport& r
     if (input.count() == 0) throw Error(input_store + ": the store holds no points");
     bsp::BlockParams bp;
     bp.block_points = c.params.block_points;
+    c.hooks.start("bsp", 0);
     c.hooks.step("bsp", 0);
     tree = bsp::build_blocks(input, bsp_store, bp,
                              std::max(c.plan.bsp_buffers, bsp::min_memory_bytes(input, bp)), tmp);
@@ -459,6 +471,7 @@ LayoutState phase_layout(Ctx& c, const bsp::BlockTree& tree, LayoutReport& repor
   }
   pr.resumed_from = next_block;
   pr.items = nblocks;
+  c.hooks.start("layout", next_block);
   uint32_t unit_first_block = next_block;
   auto checkpoint = [&](uint32_t blocks_done) {
     if (!c.journal) return;
@@ -618,6 +631,7 @@ void phase_records(Ctx& c, const LayoutState& st, LayoutReport& report, PhaseRep
   }
   pr.resumed_from = next;
   pr.items = count;
+  c.hooks.start("records", next);
   auto checkpoint = [&](uint32_t done) {
     if (!c.journal) return;
     BlobWriter w(kTagRecords);
@@ -749,6 +763,7 @@ FilterReport phase_filter(Ctx& c, const std::string& output, const spectral::Fil
     pr->resumed_from = next;
     pr->items = count;
   }
+  c.hooks.start("filter", next);
   auto checkpoint = [&](uint32_t done) {
     if (!c.journal) return;
     BlobWriter w(kTagFilter);
