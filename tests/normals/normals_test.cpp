@@ -95,8 +95,8 @@ TEST(Knn, MatchesBruteForceWithTiesAndRadius) {
 
 // Median unsigned angle error at noise sigma = 0.1% of the diagonal, per shape, 50k points
 // (sigma is then 0.2-0.35 of the point spacing). The PCA error from noise falls like 1/k, so
-// this needs k = 48; with the default k = 16 the same clouds give 3.8-5.6 degrees
-// (docs/normals.md has the table). At a tenth of that noise the default k is within 1 degree.
+// this needs k = 48 (the default); with k = 16 the same clouds give 3.8-5.6 degrees
+// (docs/normals.md has the table). At a tenth of that noise k = 16 is within 1 degree.
 TEST(Normals, AngularErrorOnGeneratedSurfaces) {
   struct Case {
     double noise;
@@ -254,7 +254,9 @@ TEST(Normals, CgalDemoPointSets) {
       ref.insert(ref.end(), batch.begin(), batch.begin() + n);
     auto pts = ref;
     normals::NormalStats stats;
-    normals::estimate_normals(pts, {}, stats);
+    normals::NormalParams p16;  // these clean scans keep more detail with few neighbours
+    p16.k = 16;
+    normals::estimate_normals(pts, p16, stats);
     const Figures fig = compare(pts, ref);
     const std::string name = fs::path(f).stem().string();
     if (name == "sphere_20k_normal") {

@@ -38,7 +38,10 @@ struct ViewRange {
 };
 
 struct NormalParams {
-  uint32_t k = 16;        // neighbours of the PCA fit, the point itself included (>= 3)
+  // Neighbours of the PCA fit, the point itself included (>= 3). 48: the median error at
+  // noise sigma = 0.1% of the diagonal is <= 2 degrees on 50k-point generated surfaces
+  // (docs/normals.md); clean, detailed scans keep more detail with 16-24.
+  uint32_t k = 48;
   double radius = 0;      // > 0: only neighbours within this distance (0 = kNN only)
   uint32_t orient_k = 8;  // neighbours per point in the orientation graph (<= k)
   bool orient = true;     // false: leave the PCA sign (arbitrary)
