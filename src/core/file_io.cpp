@@ -410,7 +410,7 @@ StateIn::StateIn(const std::string& blob, const char* kind, uint32_t version, st
 
 void StateIn::bytes(void* p, size_t n) {
   if (n > end_ - pos_) fail("the state ends early");
-  std::memcpy(p, blob_.data() + pos_, n);
+  if (n) std::memcpy(p, blob_.data() + pos_, n);  // p may be null for an empty field
   pos_ += n;
 }
 

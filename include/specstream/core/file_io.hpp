@@ -113,7 +113,9 @@ class StateOut {
   void put(T v) {
     bytes(&v, sizeof v);
   }
-  void bytes(const void* p, size_t n) { buf_.append(static_cast<const char*>(p), n); }
+  void bytes(const void* p, size_t n) {
+    if (n) buf_.append(static_cast<const char*>(p), n);  // p may be null for an empty field
+  }
   void str(const std::string& s) {
     put<uint64_t>(s.size());
     buf_ += s;
