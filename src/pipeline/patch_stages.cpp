@@ -53,9 +53,14 @@ int fft_friendly(int n) {
 
 }  // namespace
 
-void fit_patch(std::span<const Point> interior, const geom::NormalCone& cone,
-               std::span<const Point> candidates, const SpectralParams& params, PatchScratch& s,
-               PreparedPatch& out, sda::HeightGrid& grid, std::vector<uint32_t>& overlap) {
+namespace {
+
+// The body of both fit_patch forms; `candidates` is a list of contiguous ranges whose
+// concatenation is the candidate sequence.
+void fit_patch_ranges(std::span<const Point> interior, const geom::NormalCone& cone,
+                      std::span<const std::span<const Point>> candidates,
+                      const SpectralParams& params, PatchScratch& s, PreparedPatch& out,
+                      sda::HeightGrid& grid, std::vector<uint32_t>& overlap) {
   s.world.clear();
   for (const Point& p : interior) s.world.push_back(pos(p));
   out.frame = sda::make_patch_frame(cone.axis, s.world, out.interior);
@@ -82,13 +87,17 @@ void fit_patch(std::span<const Point> interior, const geom::NormalCone& cone,
   const double limit = 0.5 * params.layout.max_aperture + params.overlap_cone_widen;
   const double cos_limit = std::cos(std::min(limit, M_PI));
   overlap.clear();
-  for (size_t k = 0; k < candidates.size(); ++k) {
-    const Eigen::Vector3d local = out.frame.to_local(pos(candidates[k]));
-    if (!out.extended.contains(local.x(), local.y())) continue;
-    if (nrm(candidates[k]).dot(out.frame.axis_n) < cos_limit) continue;
-    overlap.push_back(static_cast<uint32_t>(k));
-    s.uvh.push_back(local);
-  }
+  uint32_t k = 0;
+  for (const std::span<const Point> range : candidates)
+    for (const Point& c : range) {
+      const Eigen::Vector3d local = out.frame.to_local(pos(c));
+      if (out.extended.contains(local.x(), local.y()) &&
+          nrm(c).dot(out.frame.axis_n) >= cos_limit) {
+        overlap.push_back(k);
+        s.uvh.push_back(local);
+      }
+      ++k;
+    }
   out.overlap_points = static_cast<uint32_t>(overlap.size());
   sda::GridSize size =
       sda::grid_size(out.extended.width(), out.extended.height(), s.uvh.size(), params.kappa);
@@ -102,6 +111,22 @@ void fit_patch(std::span<const Point> interior, const geom::NormalCone& cone,
     se += d * d;
   }
   out.sda_rms = std::sqrt(se / std::max<size_t>(1, n_interior));
+}
+
+}  // namespace
+
+void fit_patch(std::span<const Point> interior, const geom::NormalCone& cone,
+               std::span<const Point> candidates, const SpectralParams& params, PatchScratch& s,
+               PreparedPatch& out, sda::HeightGrid& grid, std::vector<uint32_t>& overlap) {
+  const std::span<const Point> one[1] = {candidates};
+  fit_patch_ranges(interior, cone, one, params, s, out, grid, overlap);
+}
+
+void fit_patch(std::span<const Point> interior, const geom::NormalCone& cone,
+               std::span<const std::span<const Point>> candidates, const SpectralParams& params,
+               PatchScratch& s, PreparedPatch& out, sda::HeightGrid& grid,
+               std::vector<uint32_t>& overlap) {
+  fit_patch_ranges(interior, cone, candidates, params, s, out, grid, overlap);
 }
 
 void build_blend_weights(std::span<const Point> interior, const PreparedPatch& patch,

@@ -2,6 +2,7 @@
 
 #include "specstream/pipeline/patch_stages.hpp"
 
+#include <sys/mman.h>
 #include <tbb/enumerable_thread_specific.h>
 #include <tbb/parallel_for.h>
 
@@ -20,8 +21,32 @@ double seconds_since(Clock::time_point t0) {
 }
 
 inline Eigen::Vector3d pos(const Point& p) { return {p.p[0], p.p[1], p.p[2]}; }
-inline Eigen::Vector3d nrm(const Point& p) { return {p.n[0], p.n[1], p.n[2]}; }
 
+
+// Large arrays that are filled once and then read: asking for transparent huge pages makes
+// them fault in 512 times fewer pages (page faults were a quarter of the in-core pipeline's
+// time on a virtual machine). Only a hint: where the kernel does not support it, nothing
+// changes. The vector is emptied and gets capacity n (reserve_...) or n value-initialised
+// elements (resize_...).
+template <class T>
+void reserve_with_huge_pages(std::vector<T>& v, size_t n) {
+  v.clear();
+  v.shrink_to_fit();
+  v.reserve(n);
+#ifdef MADV_HUGEPAGE
+  const size_t bytes = n * sizeof(T);
+  if (bytes >= (size_t(4) << 20)) {
+    const uintptr_t a = (reinterpret_cast<uintptr_t>(v.data()) + 4095) & ~uintptr_t(4095);
+    const uintptr_t e = (reinterpret_cast<uintptr_t>(v.data()) + bytes) & ~uintptr_t(4095);
+    if (e > a) madvise(reinterpret_cast<void*>(a), e - a, MADV_HUGEPAGE);
+  }
+#endif
+}
+template <class T>
+void resize_with_huge_pages(std::vector<T>& v, size_t n) {
+  reserve_with_huge_pages(v, n);
+  v.resize(n);
+}
 
 // Runs body(patch_id) over all patches in parallel, one patch per task.
 template <class Body>
@@ -42,29 +67,51 @@ SpectralModel SpectralModel::build(std::span<const Point> points, const Spectral
   m.stats_.times.clustering = lstats.seconds_clustering;
   m.stats_.times.merging = lstats.seconds_neighbours + lstats.seconds_merging;
   const size_t np = m.layout_.patches.size();
+  const size_t n = points.size();
   m.patches_.resize(np);
   std::vector<sda::HeightGrid> grids(np);
-  std::vector<std::vector<uint32_t>> overlaps(np);
+  std::vector<std::vector<uint64_t>> overlaps(np);  // slots of each patch's overlap points
   tbb::enumerable_thread_specific<PatchScratch> scratch;
 
-  // SDA: frame, overlap, grid.
+  // Points in patch order (counted in the SDA stage: it is the SDA's input gathering).
   auto t0 = Clock::now();
+  m.patch_begin_.assign(np + 1, 0);
+  for (size_t id = 0; id < np; ++id)
+    m.patch_begin_[id + 1] = m.patch_begin_[id] + m.layout_.patches[id].points.size();
+  resize_with_huge_pages(m.slot_of_, n);
+  std::vector<Point> local;
+  resize_with_huge_pages(local, n);
+  for_each_patch(np, [&](uint32_t id) {
+    const auto& ids = m.layout_.patches[id].points;
+    const uint64_t b = m.patch_begin_[id];
+    for (size_t k = 0; k < ids.size(); ++k) {
+      local[b + k] = points[ids[k]];
+      m.slot_of_[ids[k]] = static_cast<uint32_t>(b + k);
+    }
+  });
+  auto interior_of = [&](uint32_t id) {
+    return std::span<const Point>(local.data() + m.patch_begin_[id],
+                                  m.patch_begin_[id + 1] - m.patch_begin_[id]);
+  };
+
+  // SDA: frame, overlap, grid. The candidates are the neighbours' points, in neighbour order.
   for_each_patch(np, [&](uint32_t id) {
     PatchScratch& s = scratch.local();
+    thread_local std::vector<std::span<const Point>> ranges;
+    thread_local std::vector<uint32_t> picked;
     const layout::Patch& patch = m.layout_.patches[id];
-    std::vector<Point> interior, candidates;
-    std::vector<uint32_t> candidate_ids;
-    interior.reserve(patch.points.size());
-    for (uint32_t i : patch.points) interior.push_back(points[i]);
-    for (uint32_t nb : patch.neighbours)
-      for (uint32_t j : m.layout_.patches[nb].points) {
-        candidates.push_back(points[j]);
-        candidate_ids.push_back(j);
-      }
-    std::vector<uint32_t> picked;
-    fit_patch(interior, patch.cone, candidates, params, s, m.patches_[id], grids[id], picked);
+    ranges.clear();
+    for (uint32_t nb : patch.neighbours) ranges.push_back(interior_of(nb));
+    fit_patch(interior_of(id), patch.cone, ranges, params, s, m.patches_[id], grids[id], picked);
+    // Candidate index -> slot: walk the ranges alongside the ascending picks.
     overlaps[id].clear();
-    for (uint32_t k : picked) overlaps[id].push_back(candidate_ids[k]);
+    overlaps[id].reserve(picked.size());
+    size_t r = 0;
+    uint64_t range_first = 0;  // candidate index of ranges[r][0]
+    for (uint32_t k : picked) {
+      while (k >= range_first + ranges[r].size()) range_first += ranges[r++].size();
+      overlaps[id].push_back(m.patch_begin_[patch.neighbours[r]] + (k - range_first));
+    }
   });
   m.stats_.times.sda = seconds_since(t0);
 
@@ -79,28 +126,29 @@ SpectralModel SpectralModel::build(std::span<const Point> points, const Spectral
   t0 = Clock::now();
   for_each_patch(np, [&](uint32_t id) {
     PatchScratch& s = scratch.local();
-    std::vector<Point> interior;
-    for (uint32_t i : m.layout_.patches[id].points) interior.push_back(points[i]);
-    build_blend_weights(interior, m.patches_[id], params, {grids[id].nu, grids[id].nv}, s,
+    build_blend_weights(interior_of(id), m.patches_[id], params, {grids[id].nu, grids[id].nv}, s,
                         m.patches_[id].weight);
     sda::HeightGrid().h.swap(grids[id].h);  // the SDA grid lives on as its spectrum
   });
   m.stats_.times.blend_functions = seconds_since(t0);
+  std::vector<Point>().swap(local);
 
-  // Which patches' overlaps hold each point (CSR), filled in patch order: deterministic.
-  m.cover_offsets_.assign(points.size() + 1, 0);
+  // Which patches' overlaps hold each slot (CSR), filled in patch order: deterministic.
+  resize_with_huge_pages(m.cover_offsets_, n + 1);
   for (const auto& ov : overlaps)
-    for (uint32_t j : ov) ++m.cover_offsets_[j + 1];
-  for (size_t i = 0; i < points.size(); ++i) m.cover_offsets_[i + 1] += m.cover_offsets_[i];
-  m.cover_ids_.resize(m.cover_offsets_.back());
-  std::vector<uint64_t> fill(m.cover_offsets_.begin(), m.cover_offsets_.end() - 1);
-  for (uint32_t id = 0; id < np; ++id)
-    for (uint32_t j : overlaps[id]) m.cover_ids_[fill[j]++] = id;
+    for (uint64_t j : ov) ++m.cover_offsets_[j + 1];
+  for (size_t i = 0; i < n; ++i) m.cover_offsets_[i + 1] += m.cover_offsets_[i];
+  resize_with_huge_pages(m.cover_ids_, m.cover_offsets_.back());
+  {
+    std::vector<uint64_t> fill(m.cover_offsets_.begin(), m.cover_offsets_.end() - 1);
+    for (uint32_t id = 0; id < np; ++id)
+      for (uint64_t j : overlaps[id]) m.cover_ids_[fill[j]++] = id;
+  }
 
   // Statistics.
   Box3 box;
   for (const Point& p : points) box.add(p.p);
-  m.stats_.points = points.size();
+  m.stats_.points = n;
   m.stats_.patches = static_cast<uint32_t>(np);
   m.stats_.diagonal = box.diagonal();
   double se = 0;
@@ -110,7 +158,7 @@ SpectralModel SpectralModel::build(std::span<const Point> points, const Spectral
     m.stats_.grid_cells += uint64_t(p.spectrum.grid_nu) * p.spectrum.grid_nv;
     se += p.sda_rms * p.sda_rms * m.layout_.patches[id].points.size();
   }
-  m.stats_.sda_rms = std::sqrt(se / points.size());
+  m.stats_.sda_rms = std::sqrt(se / n);
   return m;
 }
 
@@ -120,6 +168,7 @@ std::vector<Point> SpectralModel::filter(std::span<const Point> points,
   if (points.size() != layout_.home_patch.size())
     throw Error("filter: the points are not the ones the model was built from");
   const size_t np = patches_.size();
+  const size_t n = points.size();
   std::vector<spectral::Spectrum> filtered(np);
   std::vector<blend::PatchSurface> surfaces(np);
   std::vector<double> patch_error(np, 0.0);
@@ -143,41 +192,70 @@ std::vector<Point> SpectralModel::filter(std::span<const Point> points,
   });
   stats.times.inverse_dft = seconds_since(t0);
 
+  // Reconstruction in patch order: positions are gathered into slots, blended there
+  // (sequential reads of the positions and the cover lists), and scattered back at the end.
   t0 = Clock::now();
-  std::vector<Point> out(points.begin(), points.end());
-  std::vector<uint8_t> refit(points.size(), 0), multi(points.size(), 0);
+  struct Result {
+    Eigen::Vector3d position;
+    float normal[3];
+    uint8_t refit, multi;
+  };
+  std::vector<Result> res;
+  resize_with_huge_pages(res, n);
+  for_each_patch(np, [&](uint32_t id) {
+    const auto& ids = layout_.patches[id].points;
+    const uint64_t b = patch_begin_[id];
+    for (size_t k = 0; k < ids.size(); ++k) {
+      const Point& q = points[ids[k]];
+      res[b + k].position = pos(q);
+      for (int a = 0; a < 3; ++a) res[b + k].normal[a] = q.n[a];  // input normal, for now
+    }
+  });
   for_each_patch(np, [&](uint32_t id) {
     const blend::PatchSurface& home = surfaces[id];
     const blend::PatchSurface* others[64];
-    for (uint32_t i : layout_.patches[id].points) {
-      auto cover = covering(i);
+    for (uint64_t slot = patch_begin_[id]; slot < patch_begin_[id + 1]; ++slot) {
       size_t k = 0;
-      for (uint32_t c : cover)
+      for (uint32_t c : covering_slot(slot))
         if (k < 64) others[k++] = &surfaces[c];
-      const Eigen::Vector3d x = pos(points[i]);
-      blend::BlendedPoint b =
-          blend::blend_point(x, home, std::span<const blend::PatchSurface* const>(others, k),
-                             params_.blend);
-      Point& q = out[i];
-      for (int a = 0; a < 3; ++a) {
-        q.p[a] = b.position[a];
-        q.n[a] = static_cast<float>(b.normal[a]);
-      }
+      Result& r = res[slot];
+      const blend::BlendedPoint b = blend::blend_point(
+          r.position, home, std::span<const blend::PatchSurface* const>(others, k),
+          params_.blend);
       // Keep the input's orientation convention.
-      if (b.normal.dot(nrm(points[i])) < 0)
-        for (int a = 0; a < 3; ++a) q.n[a] = -q.n[a];
-      refit[i] = b.refitted;
-      multi[i] = b.patches > 1;
+      const bool flip = b.normal.dot(Eigen::Vector3d(r.normal[0], r.normal[1], r.normal[2])) < 0;
+      r.position = b.position;
+      for (int a = 0; a < 3; ++a) {
+        r.normal[a] = static_cast<float>(b.normal[a]);
+        if (flip) r.normal[a] = -r.normal[a];
+      }
+      r.refit = b.refitted;
+      r.multi = b.patches > 1;
+    }
+  });
+  std::vector<Point> out;
+  reserve_with_huge_pages(out, n);
+  out.assign(points.begin(), points.end());
+  for_each_patch(np, [&](uint32_t id) {
+    const auto& ids = layout_.patches[id].points;
+    const uint64_t b = patch_begin_[id];
+    for (size_t k = 0; k < ids.size(); ++k) {
+      const Result& r = res[b + k];
+      Point& q = out[ids[k]];
+      for (int a = 0; a < 3; ++a) {
+        q.p[a] = r.position[a];
+        q.n[a] = r.normal[a];
+      }
     }
   });
   stats.times.reconstruction = seconds_since(t0);
 
-  stats.points = points.size();
+  stats.points = n;
   stats.refitted_normals = 0;
   stats.blended_points = 0;
-  for (size_t i = 0; i < points.size(); ++i) {
-    stats.refitted_normals += refit[i];
-    stats.blended_points += multi[i];
+  for (const Result& r : res) {
+    stats.refitted_normals += r.refit;
+    stats.blended_points += r.multi;
   }
   double se = 0, cells = 0;
   stats.max_parseval_error = 0;

@@ -37,6 +37,12 @@ struct PatchScratch {
 void fit_patch(std::span<const Point> interior, const geom::NormalCone& cone,
                std::span<const Point> candidates, const SpectralParams& params, PatchScratch& s,
                PreparedPatch& out, sda::HeightGrid& grid, std::vector<uint32_t>& overlap);
+// Same, with the candidates given as contiguous ranges (e.g. each neighbour's points where the
+// caller keeps points in patch order); `overlap` indexes their concatenation.
+void fit_patch(std::span<const Point> interior, const geom::NormalCone& cone,
+               std::span<const std::span<const Point>> candidates, const SpectralParams& params,
+               PatchScratch& s, PreparedPatch& out, sda::HeightGrid& grid,
+               std::vector<uint32_t>& overlap);
 
 // The blending function of a fitted patch (grid at least as fine as the SDA grid).
 void build_blend_weights(std::span<const Point> interior, const PreparedPatch& patch,

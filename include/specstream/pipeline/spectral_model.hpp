@@ -83,16 +83,25 @@ class SpectralModel {
   const std::vector<PreparedPatch>& patches() const { return patches_; }
   const ModelStats& stats() const { return stats_; }
   const SpectralParams& params() const { return params_; }
-  // Patches (other than its home) whose overlap holds point i.
-  std::span<const uint32_t> covering(uint32_t i) const {
-    return {cover_ids_.data() + cover_offsets_[i], cover_ids_.data() + cover_offsets_[i + 1]};
-  }
+  // Patches (other than its home) whose overlap holds point i, ascending.
+  std::span<const uint32_t> covering(uint32_t i) const { return covering_slot(slot_of_[i]); }
 
  private:
+  // Internally points are handled in patch order (patch 0's points, then patch 1's, each
+  // ascending by input index): a patch and its neighbours are then a few contiguous ranges,
+  // so the per-patch stages read memory in order instead of gathering every point at random.
+  // slot_of_[i] is the position of input point i in that order; patch p holds the slots
+  // [patch_begin_[p], patch_begin_[p + 1]).
+  std::span<const uint32_t> covering_slot(uint64_t slot) const {
+    return {cover_ids_.data() + cover_offsets_[slot], cover_ids_.data() + cover_offsets_[slot + 1]};
+  }
+
   SpectralParams params_;
   layout::PatchLayout layout_;
   std::vector<PreparedPatch> patches_;
-  std::vector<uint64_t> cover_offsets_;
+  std::vector<uint64_t> patch_begin_;
+  std::vector<uint32_t> slot_of_;
+  std::vector<uint64_t> cover_offsets_;  // by slot
   std::vector<uint32_t> cover_ids_;
   ModelStats stats_;
 };
