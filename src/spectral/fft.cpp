@@ -4,6 +4,7 @@
 
 #include <fftw3.h>
 
+#include <array>
 #include <cmath>
 #include <cstring>
 #include <map>
@@ -36,34 +37,42 @@ int Spectrum::copies() const {
 
 namespace {
 
-struct PlanPair {
-  fftwf_plan r2c = nullptr;
-  fftwf_plan c2r = nullptr;
-};
-
 // Per-thread aligned work arrays. Allocated with fftwf_alloc_* (SIMD alignment, the same as the
 // arrays the plans were made on, which the new-array execute functions require), grown on demand
 // and then reused, so a thread that has seen its largest size allocates nothing more.
+// `cplx` holds a whole half spectrum; `row` / `row_c` one row (real / its half spectrum),
+// `col` one column of complex coefficients.
 struct Buffers {
-  float* real = nullptr;
+  float* row = nullptr;
+  fftwf_complex* row_c = nullptr;
+  fftwf_complex* col = nullptr;
   fftwf_complex* cplx = nullptr;
-  size_t real_cap = 0, cplx_cap = 0;
-  void reserve(size_t nr, size_t nc) {
-    if (nr > real_cap) {
-      if (real) fftwf_free(real);
-      real = fftwf_alloc_real(nr);
-      real_cap = nr;
+  size_t row_cap = 0, col_cap = 0, cplx_cap = 0;
+  void reserve(int tu, int tv) {
+    const size_t ncu = size_t(tu / 2 + 1);
+    if (size_t(tu) > row_cap) {
+      if (row) fftwf_free(row);
+      if (row_c) fftwf_free(row_c);
+      row = fftwf_alloc_real(tu);
+      row_c = fftwf_alloc_complex(ncu);
+      row_cap = tu;
     }
-    if (nc > cplx_cap) {
+    if (size_t(tv) > col_cap) {
+      if (col) fftwf_free(col);
+      col = fftwf_alloc_complex(tv);
+      col_cap = tv;
+    }
+    if (ncu * tv > cplx_cap) {
       if (cplx) fftwf_free(cplx);
-      cplx = fftwf_alloc_complex(nc);
-      cplx_cap = nc;
+      cplx = fftwf_alloc_complex(ncu * tv);
+      cplx_cap = ncu * tv;
     }
-    if (!real || !cplx) throw Error("FFT: out of memory for work arrays");
+    if (!row || !row_c || !col || !cplx) throw Error("FFT: out of memory for work arrays");
   }
   ~Buffers() {
-    if (real) fftwf_free(real);
-    if (cplx) fftwf_free(cplx);
+    for (void* p : {static_cast<void*>(row), static_cast<void*>(row_c), static_cast<void*>(col),
+                    static_cast<void*>(cplx)})
+      if (p) fftwf_free(p);
   }
 };
 
@@ -77,39 +86,47 @@ bool is_detrend(Boundary b) { return b == Boundary::kDetrend || b == Boundary::k
 
 }  // namespace
 
+// A 2D transform is done as 1D transforms: rows (r2c / c2r of length tu), then columns (c2c of
+// length tv, each copied into an aligned buffer). Plans are then keyed by one length, and the
+// few dozen lengths that grid sizes of the form 2^a 3^b 5^c give are planned once; 2D plans
+// were keyed by (tu, tv), hundreds of pairs on a large layout, each planned under the lock
+// while the other threads waited (planning was 80% of the forward-transform stage).
 struct FftEngine::Impl {
+  enum Kind : int { kR2C, kC2R, kForward, kBackward };
   mutable std::mutex mutex;
-  // Plans live until the engine dies (process exit); map nodes are stable, so the pointers handed
-  // out stay valid while other sizes are added.
-  std::map<std::pair<int, int>, PlanPair> plans;
+  // All four plans of a length are made together (an inverse after a forward plans nothing).
+  // Map nodes are stable and plans live until the engine dies (process exit).
+  std::map<int, std::array<fftwf_plan, 4>> plans;
 
-  const PlanPair& get(int tu, int tv) {
+  fftwf_plan get(Kind kind, int n) {
     std::lock_guard<std::mutex> lock(mutex);  // the FFTW planner is not thread-safe
-    auto it = plans.find({tu, tv});
-    if (it != plans.end()) return it->second;
-    const size_t nr = size_t(tu) * tv, nc = size_t(tu / 2 + 1) * tv;
-    float* r = fftwf_alloc_real(nr);
-    fftwf_complex* c = fftwf_alloc_complex(nc);
+    auto it = plans.find(n);
+    if (it != plans.end()) return it->second[kind];
+    // Planned on fresh aligned arrays (FFTW_ESTIMATE does not touch them); the per-thread
+    // buffers the plans are executed on come from the same allocator, so their alignment
+    // matches, as the new-array execute functions require.
+    float* r = fftwf_alloc_real(n);
+    fftwf_complex* c = fftwf_alloc_complex(n);
     if (!r || !c) {
       if (r) fftwf_free(r);
       if (c) fftwf_free(c);
       throw Error("FFT: out of memory while planning");
     }
-    PlanPair p;
-    // Dims (tv, tu): the last is the fastest, matching HeightGrid's h[j * nu + i].
-    p.r2c = fftwf_plan_dft_r2c_2d(tv, tu, r, c, FFTW_ESTIMATE);
-    p.c2r = fftwf_plan_dft_c2r_2d(tv, tu, c, r, FFTW_ESTIMATE);
+    std::array<fftwf_plan, 4> p;
+    p[kR2C] = fftwf_plan_dft_r2c_1d(n, r, c, FFTW_ESTIMATE);
+    p[kC2R] = fftwf_plan_dft_c2r_1d(n, c, r, FFTW_ESTIMATE);
+    p[kForward] = fftwf_plan_dft_1d(n, c, c, FFTW_FORWARD, FFTW_ESTIMATE);
+    p[kBackward] = fftwf_plan_dft_1d(n, c, c, FFTW_BACKWARD, FFTW_ESTIMATE);
     fftwf_free(r);
     fftwf_free(c);
-    if (!p.r2c || !p.c2r) throw Error("FFT: could not plan a transform of this size");
-    return plans.emplace(std::make_pair(tu, tv), p).first->second;
+    for (fftwf_plan q : p)
+      if (!q) throw Error("FFT: could not plan a transform of this size");
+    return plans.emplace(n, p).first->second[kind];
   }
 
   ~Impl() {
-    for (auto& [key, p] : plans) {
-      fftwf_destroy_plan(p.r2c);
-      fftwf_destroy_plan(p.c2r);
-    }
+    for (auto& [n, p] : plans)
+      for (fftwf_plan q : p) fftwf_destroy_plan(q);
   }
 };
 
@@ -183,24 +200,44 @@ void FftEngine::forward(const sda::HeightGrid& grid, Spectrum& out, Boundary bou
   const int tv = is_mirror(boundary) ? 2 * nv : nv;
   out.nu = tu;
   out.nv = tv;
-  const PlanPair& plans = impl_->get(tu, tv);
+  const int ncu = tu / 2 + 1;
+  const fftwf_plan rows = impl_->get(Impl::kR2C, tu);
+  const fftwf_plan cols = impl_->get(Impl::kForward, tv);
   Buffers& buf = thread_buffers();
-  const size_t nc = size_t(tu / 2 + 1) * tv;
-  buf.reserve(size_t(tu) * tv, nc);
+  buf.reserve(tu, tv);
 
+  // Rows: the mirrored rows j >= nv repeat rows 2 nv - 1 - j, so their transforms are copies.
   const double cx = 0.5 * (nu - 1), cy = 0.5 * (nv - 1);
+  const size_t row_bytes = size_t(ncu) * sizeof(fftwf_complex);
   for (int j = 0; j < tv; ++j) {
-    const int js = j < nv ? j : 2 * nv - 1 - j;  // half-sample mirror about the box edge
-    float* row = buf.real + size_t(j) * tu;
-    const float* src = grid.h.data() + size_t(js) * nu;
+    fftwf_complex* dst = buf.cplx + size_t(j) * ncu;
+    if (j >= nv) {
+      std::memcpy(static_cast<void*>(dst), buf.cplx + size_t(2 * nv - 1 - j) * ncu, row_bytes);
+      continue;
+    }
+    const float* src = grid.h.data() + size_t(j) * nu;
     for (int i = 0; i < tu; ++i) {
-      const int is = i < nu ? i : 2 * nu - 1 - i;
-      row[i] = float(src[is] - out.trend_at(is - cx, js - cy));
+      const int is = i < nu ? i : 2 * nu - 1 - i;  // half-sample mirror about the box edge
+      buf.row[i] = float(src[is] - out.trend_at(is - cx, j - cy));
+    }
+    fftwf_execute_dft_r2c(rows, buf.row, buf.row_c);
+    std::memcpy(static_cast<void*>(dst), buf.row_c, row_bytes);
+  }
+  // Columns.
+  const size_t nc = size_t(ncu) * tv;
+  out.c.resize(nc);
+  auto* oc = reinterpret_cast<fftwf_complex*>(out.c.data());
+  for (int k = 0; k < ncu; ++k) {
+    for (int j = 0; j < tv; ++j) {
+      buf.col[j][0] = buf.cplx[size_t(j) * ncu + k][0];
+      buf.col[j][1] = buf.cplx[size_t(j) * ncu + k][1];
+    }
+    fftwf_execute_dft(cols, buf.col, buf.col);
+    for (int j = 0; j < tv; ++j) {
+      oc[size_t(j) * ncu + k][0] = buf.col[j][0];
+      oc[size_t(j) * ncu + k][1] = buf.col[j][1];
     }
   }
-  fftwf_execute_dft_r2c(plans.r2c, buf.real, buf.cplx);
-  out.c.resize(nc);
-  std::memcpy(static_cast<void*>(out.c.data()), buf.cplx, nc * sizeof(fftwf_complex));
 }
 
 void FftEngine::inverse(const Spectrum& in, sda::HeightGrid& grid) {
@@ -209,13 +246,24 @@ void FftEngine::inverse(const Spectrum& in, sda::HeightGrid& grid) {
   if (tu < 1 || tv < 1 || nu < 1 || nv < 1 || nu > tu || nv > tv ||
       in.c.size() != in.coeff_count())
     throw Error("FFT: spectrum is empty or its size does not match its dimensions");
-  const PlanPair& plans = impl_->get(tu, tv);
+  const int ncu = tu / 2 + 1;
+  const fftwf_plan cols = impl_->get(Impl::kBackward, tv);
+  const fftwf_plan rows = impl_->get(Impl::kC2R, tu);
   Buffers& buf = thread_buffers();
-  const size_t nc = in.coeff_count();
-  buf.reserve(size_t(tu) * tv, nc);
-  // c2r destroys its input: transform a copy.
-  std::memcpy(static_cast<void*>(buf.cplx), in.c.data(), nc * sizeof(fftwf_complex));
-  fftwf_execute_dft_c2r(plans.c2r, buf.cplx, buf.real);
+  buf.reserve(tu, tv);
+  const auto* ic = reinterpret_cast<const fftwf_complex*>(in.c.data());
+  // Columns; only the rows of the grid itself (j < nv) are needed afterwards.
+  for (int k = 0; k < ncu; ++k) {
+    for (int j = 0; j < tv; ++j) {
+      buf.col[j][0] = ic[size_t(j) * ncu + k][0];
+      buf.col[j][1] = ic[size_t(j) * ncu + k][1];
+    }
+    fftwf_execute_dft(cols, buf.col, buf.col);
+    for (int j = 0; j < nv; ++j) {
+      buf.cplx[size_t(j) * ncu + k][0] = buf.col[j][0];
+      buf.cplx[size_t(j) * ncu + k][1] = buf.col[j][1];
+    }
+  }
 
   grid.nu = nu;
   grid.nv = nv;
@@ -227,9 +275,12 @@ void FftEngine::inverse(const Spectrum& in, sda::HeightGrid& grid) {
   const double scale = 1.0 / (double(tu) * tv);
   const double cx = 0.5 * (nu - 1), cy = 0.5 * (nv - 1);
   for (int j = 0; j < nv; ++j) {
-    const float* row = buf.real + size_t(j) * tu;
+    // c2r destroys its input: transform a copy of the row.
+    std::memcpy(static_cast<void*>(buf.row_c), buf.cplx + size_t(j) * ncu,
+                size_t(ncu) * sizeof(fftwf_complex));
+    fftwf_execute_dft_c2r(rows, buf.row_c, buf.row);
     float* dst = grid.h.data() + size_t(j) * nu;
-    for (int i = 0; i < nu; ++i) dst[i] = float(row[i] * scale + in.trend_at(i - cx, j - cy));
+    for (int i = 0; i < nu; ++i) dst[i] = float(buf.row[i] * scale + in.trend_at(i - cx, j - cy));
   }
 }
 
