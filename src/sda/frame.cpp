@@ -36,11 +36,48 @@ double cross(const Eigen::Vector2d& o, const Eigen::Vector2d& a, const Eigen::Ve
 
 // Andrew's monotone chain; counter-clockwise, no collinear points. Sorting makes the result
 // independent of input order.
+//
+// Before sorting, points strictly inside the polygon of the extreme points along x, y, x + y
+// and x - y are dropped (they cannot be hull vertices): a patch's few thousand samples shrink
+// to a few hundred candidates. "Strictly" carries a relative margin, so a point that rounding
+// could put on either side of a polygon edge is kept and the hull is the one of all points.
 void convex_hull(std::span<const Eigen::Vector2d> pts, std::vector<Eigen::Vector2d>& hull) {
-  std::vector<Eigen::Vector2d> p;
-  p.reserve(pts.size());
-  for (const auto& q : pts)
-    if (std::isfinite(q.x()) && std::isfinite(q.y())) p.push_back(q);
+  thread_local std::vector<Eigen::Vector2d> p;
+  p.clear();
+  // Extreme points in the eight directions, in counter-clockwise order around the set.
+  Eigen::Vector2d ext[8];
+  bool any = false;
+  for (const auto& q : pts) {
+    if (!std::isfinite(q.x()) || !std::isfinite(q.y())) continue;
+    if (!any) {
+      for (auto& e : ext) e = q;
+      any = true;
+      continue;
+    }
+    if (q.x() < ext[0].x()) ext[0] = q;                          // left
+    if (q.x() + q.y() < ext[1].x() + ext[1].y()) ext[1] = q;     // lower left
+    if (q.y() < ext[2].y()) ext[2] = q;                          // bottom
+    if (q.x() - q.y() > ext[3].x() - ext[3].y()) ext[3] = q;     // lower right
+    if (q.x() > ext[4].x()) ext[4] = q;                          // right
+    if (q.x() + q.y() > ext[5].x() + ext[5].y()) ext[5] = q;     // upper right
+    if (q.y() > ext[6].y()) ext[6] = q;                          // top
+    if (q.x() - q.y() < ext[7].x() - ext[7].y()) ext[7] = q;     // upper left
+  }
+  if (any) {
+    const double scale = std::max(ext[4].x() - ext[0].x(), ext[6].y() - ext[2].y());
+    for (const auto& q : pts) {
+      if (!std::isfinite(q.x()) || !std::isfinite(q.y())) continue;
+      bool inside = scale > 0;
+      for (int k = 0; k < 8 && inside; ++k) {
+        const Eigen::Vector2d& a = ext[k];
+        const Eigen::Vector2d& b = ext[(k + 1) % 8];
+        const double len = (b - a).norm();
+        // A zero-length edge (repeated extreme) gives no constraint.
+        if (len > 0 && cross(a, b, q) <= 1e-9 * len * scale) inside = false;
+      }
+      if (!inside) p.push_back(q);
+    }
+  }
   std::sort(p.begin(), p.end(), [](const Eigen::Vector2d& a, const Eigen::Vector2d& b) {
     return a.x() < b.x() || (a.x() == b.x() && a.y() < b.y());
   });
