@@ -194,13 +194,40 @@ bool resume_phase(Ctx& c, const std::string& phase, int tries, Resume&& resume) 
     try {
       resume(*blob, *it);
       return true;
-    } catch (const FormatError& e) {
+    } catch (const Interrupted&) {
+      throw;
+    } catch (const Error& e) {
+      // Damaged or missing state (a temporary an earlier failure removed, a flipped bit):
+      // an older checkpoint, or the phase from its start.
       c.note(phase + ": cannot continue from unit " + std::to_string(it->unit) + ": " + e.what());
     }
   }
   if (!list.empty()) c.note(phase + ": no usable checkpoint; the phase starts over");
   return false;
 }
+
+// In a journaled run a writer that is unwound by an error keeps its temporary (as a killed
+// process would), so the resume continues from its last checkpoint instead of redoing the
+// phase; without a journal the writer's destructor removes it as usual.
+template <class Writer>
+class KeepOnError {
+ public:
+  KeepOnError(const Ctx& c, std::unique_ptr<Writer>& w)
+      : writer_(w), keep_(c.journal != nullptr), exceptions_(std::uncaught_exceptions()) {}
+  ~KeepOnError() {
+    if (keep_ && writer_ && std::uncaught_exceptions() > exceptions_) {
+      try {
+        writer_->abandon();
+      } catch (...) {
+      }
+    }
+  }
+
+ private:
+  std::unique_ptr<Writer>& writer_;
+  bool keep_;
+  int exceptions_;
+};
 
 // ---- import --------------------------------------------------------------------------------
 uint64_t phase_import(Ctx& c, const std::string& input, const std::string& store_dir,
@@ -228,6 +255,7 @@ uint64_t phase_import(Ctx& c, const std::string& input, const std::string& store
     remove_path(store_dir);
     writer = std::make_unique<store::StoreWriter>(store_dir, reader->info().attributes, wo);
   }
+  KeepOnError keep(c, writer);
   c.hooks.start("import", consumed);
   Progress progress("import", reader->info().count.value_or(0), "points");
   progress.resume_from(consumed);
@@ -469,6 +497,7 @@ LayoutState phase_layout(Ctx& c, const bsp::BlockTree& tree, LayoutReport& repor
     fileio::make_dirs(job_file(c.dir, "layout"));
     writer = std::make_unique<store::StoreWriter>(points_store, bsp_points.attributes(), wo);
   }
+  KeepOnError keep(c, writer);
   pr.resumed_from = next_block;
   pr.items = nblocks;
   c.hooks.start("layout", next_block);
@@ -629,6 +658,7 @@ void phase_records(Ctx& c, const LayoutState& st, LayoutReport& report, PhaseRep
     remove_path(records_path);
     writer = std::make_unique<layout::PatchRecordWriter>(records_path, pts.store_id(), partial);
   }
+  KeepOnError keep(c, writer);
   pr.resumed_from = next;
   pr.items = count;
   c.hooks.start("records", next);
@@ -759,6 +789,7 @@ FilterReport phase_filter(Ctx& c, const std::string& output, const spectral::Fil
     if (resumable) remove_path(wo.temp_path);
     writer = io::create_point_writer(output, wo, pts.count());
   }
+  KeepOnError keep(c, writer);
   if (pr) {
     pr->resumed_from = next;
     pr->items = count;

@@ -269,3 +269,262 @@ TEST(Resume, KilledAtRandomMomentsOfEveryPhaseGivesByteIdenticalOutput) {
   // patch of rounding).
   EXPECT_LE(max_redo_points, 2.0 * 65536);
 }
+
+// R4: the Nth open / read / write / fsync / rename of a whole run fails (EIO, or
+// ENOSPC for writes), for N = 1, 2, ... over every such call of a small job (sampled for the
+// kinds with thousands of calls). Each failure is one clear error naming the file and the
+// operation, exit code 1; a resume without the fault then completes byte-identically.
+TEST(Resume, EveryInjectedIoFailureIsAClearErrorAndTheResumeCompletesIdentically) {
+  Fixture f = make_fixture("faults", 12000);
+  const std::vector<std::string> small = {"--unit-points", "8192", "--block-points", "4096"};
+  auto args = [&](const fs::path& out, const fs::path& job) {
+    auto a = f.args(out, job);
+    a.resize(a.size() - 4);  // drop the default unit / block sizes
+    a.insert(a.end(), small.begin(), small.end());
+    return a;
+  };
+  const fs::path ref = f.dir / "ref.ply";
+  {
+    Child c(args(ref, f.dir / "ref.job"), {}, f.dir / "log.txt");
+    ASSERT_EQ(c.wait(), 0) << slurp(f.dir / "log.txt");
+  }
+  const std::string ref_bytes = slurp(ref);
+  struct Kind {
+    const char* op;
+    const char* err;
+    uint64_t step_growth;  // 0: every N; else N grows geometrically past 16
+  };
+  const std::vector<Kind> kinds = {{"fsync", "EIO", 0},      {"rename", "EIO", 0},
+                                   {"open", "EIO", 1},
+                                   {"write", "ENOSPC", 1},    {"read", "EIO", 1}};
+  const fs::path out = f.dir / "out.ply", job = f.dir / "out.job";
+  int failures = 0, survived = 0;
+  for (const Kind& k : kinds) {
+    int failed_here = 0;
+    uint64_t n = 1;
+    for (int guard = 0; guard < 400; ++guard) {
+      fs::remove(out);
+      fs::remove_all(job);
+      Child c(args(out, job), {{"SPECSTREAM_FAULT", std::string(k.op) + ":" + std::to_string(n) +
+                                                       ":" + k.err}},
+              f.dir / "log.txt");
+      const int code = c.wait();
+      const std::string log = slurp(f.dir / "log.txt");
+      if (code == 0) {
+        // Past the last call of this kind: the run did not see the fault.
+        EXPECT_EQ(slurp(out), ref_bytes) << k.op << " " << n;
+        break;
+      }
+      ++failures;
+      ++failed_here;
+      EXPECT_EQ(code, 1) << k.op << ":" << n << "\n" << log;
+      EXPECT_NE(log.find("specstream: error: "), std::string::npos) << log;
+      // The message names the operation and a path.
+      const bool names_op = log.find(k.op) != std::string::npos ||
+                            (std::string(k.op) == "open" && log.find("create") != std::string::npos);
+      EXPECT_TRUE(names_op) << k.op << ":" << n << "\n" << log;
+      EXPECT_NE(log.find(f.dir.string()), std::string::npos) << k.op << ":" << n << "\n" << log;
+      // Nothing partial under the final name (a failure after the rename, e.g. the fsync of
+      // the directory, leaves the complete file).
+      if (fs::exists(out)) EXPECT_EQ(slurp(out), ref_bytes) << "partial " << out;
+      // Resume without the fault.
+      Child r(args(out, job), {}, f.dir / "log.txt");
+      const int rc = r.wait();
+      EXPECT_EQ(rc, 0) << k.op << ":" << n << "\n" << slurp(f.dir / "log.txt");
+      if (rc == 0 && slurp(out) == ref_bytes) {
+        ++survived;
+      } else {
+        ADD_FAILURE() << "resume after " << k.op << ":" << n << " differs";
+      }
+      n = (k.step_growth && n >= (kSanitized ? 4u : 16u)) ? n + n / 2 : n + (kSanitized ? 3 : 1);
+    }
+    std::printf("  %-8s %3d injected failures, each resumed\n", k.op, failed_here);
+    EXPECT_GT(failed_here, 0) << "no " << k.op << " call was ever failed";
+  }
+  std::printf("%d injected I/O failures: %d resumed to byte-identical output\n", failures,
+              survived);
+  EXPECT_EQ(survived, failures);
+}
+
+namespace {
+
+void spit(const fs::path& p, const std::string& s) {
+  std::ofstream out(p, std::ios::binary | std::ios::trunc);
+  out << s;
+}
+
+void flip_bit(const fs::path& p, uint64_t offset) {
+  std::string b = slurp(p);
+  ASSERT_LT(offset, b.size()) << p;
+  b[offset] = char(b[offset] ^ 0x10);
+  spit(p, b);
+}
+
+}  // namespace
+
+// Corruption: a flipped bit or a truncation in a journaled file (a checkpoint, a finished
+// phase's store or record file, the journal itself) is found on resume; the damaged unit or
+// phase is redone and the output is still byte-identical.
+TEST(Resume, DamageToJournaledFilesIsDetectedAndRedone) {
+  Fixture f = make_fixture("damage", 120000);
+  const fs::path ref = f.dir / "ref.ply";
+  ASSERT_EQ(run_to_end(f, ref, f.dir / "ref.job"), 0) << slurp(f.dir / "log.txt");
+  const std::string ref_bytes = slurp(ref);
+  const fs::path out = f.dir / "out.ply", job = f.dir / "out.job";
+  struct Case {
+    const char* name;
+    const char* kill_at;
+    std::function<void()> damage;
+    const char* note;  // expected in the resumed run's output
+  };
+  auto newest = [&](const std::string& prefix) {
+    fs::path best;
+    for (auto& e : fs::directory_iterator(job / "ckpt"))
+      if (e.path().filename().string().rfind(prefix, 0) == 0 &&
+          (best.empty() || e.path().filename() > best.filename()))
+        best = e.path();
+    return best;
+  };
+  const std::vector<Case> cases = {
+      {"checkpoint bit", "records:30", [&] { flip_bit(newest("records-"), 20); },
+       "is missing or damaged"},
+      {"checkpoint truncated", "filter:30",
+       [&] {
+         const auto p = newest("filter-");
+         fs::resize_file(p, fs::file_size(p) / 2);
+       },
+       "is missing or damaged"},
+      {"store chunk of an unfinished phase", "filter:20",
+       [&] { flip_bit(job / "points.store" / "points.bin", 100); },
+       "points.store is damaged; the layout is made again"},
+      {"records of a finished phase", "filter:20",
+       [&] {
+         const auto p = job / "patches.rec";
+         flip_bit(p, fs::file_size(p) / 2);
+       },
+       "patches.rec is damaged"},
+      {"partial output", "filter:30",
+       [&] { flip_bit(fs::path(out.string() + ".partial"), 600); }, ""},
+      {"journal tail torn", "records:30",
+       [&] {
+         const auto p = job / "journal.log";
+         fs::resize_file(p, fs::file_size(p) - 5);
+       },
+       "journal: a torn or damaged tail"},
+  };
+  int detected = 0;
+  for (const Case& c : cases) {
+    fs::remove(out);
+    fs::remove_all(job);
+    fs::remove(out.string() + ".partial");
+    ASSERT_EQ(run_to_end(f, out, job, {{"SPECSTREAM_KILL_AT", c.kill_at}}), 128 + SIGKILL)
+        << c.name;
+    c.damage();
+    auto loud = f.args(out, job);
+    loud.erase(loud.begin());  // without -q: the notes of the resume are the evidence
+    Child r(loud, {}, f.dir / "log.txt");
+    ASSERT_EQ(r.wait(), 0) << c.name << "\n" << slurp(f.dir / "log.txt");
+    const std::string log = slurp(f.dir / "log.txt");
+    if (*c.note) {
+      EXPECT_NE(log.find(c.note), std::string::npos) << c.name << "\n" << log;
+      if (log.find(c.note) != std::string::npos) ++detected;
+    }
+    // A text/PLY body has no checksums of its own: a flipped bit in the partial output is
+    // not detected, but every point after the last checkpoint is rewritten and the bit
+    // before it stays flipped, which the comparison below shows.
+    if (std::string(c.name) == "partial output") {
+      EXPECT_NE(slurp(out), ref_bytes) << "the flipped bit should still be there";
+      continue;
+    }
+    EXPECT_EQ(slurp(out), ref_bytes) << c.name;
+  }
+  std::printf("%d of %zu kinds of damage detected on resume, each redone to identical output\n",
+              detected, cases.size() - 1);
+}
+
+// A job directory made for another job is refused with what differs; --force starts over;
+// --resume needs a job; a finished job is not redone.
+TEST(Resume, RefusesAnotherJobsDirectoryAndSaysWhatDiffers) {
+  Fixture f = make_fixture("refuse", 20000);
+  const fs::path out = f.dir / "out.ply", job = f.dir / "out.job";
+  const std::string base = " run " + f.input.string() + " " + out.string() + " --job " +
+                           job.string();
+  auto r = e2e::run("-q" + base + " --resume");
+  EXPECT_EQ(r.exit_code, 1);
+  EXPECT_NE(r.output.find("nothing to resume: " + job.string() + " holds no job"),
+            std::string::npos)
+      << r.output;
+  ASSERT_EQ(e2e::run("-q" + base).exit_code, 0);
+  const std::string first = slurp(out);
+  r = e2e::run(base);
+  EXPECT_EQ(r.exit_code, 0);
+  EXPECT_NE(r.output.find("is already complete"), std::string::npos) << r.output;
+  r = e2e::run("-q" + base + " --filter lowpass --kappa 1.5");
+  EXPECT_EQ(r.exit_code, 1);
+  EXPECT_NE(r.output.find("specstream: error: job directory " + job.string() +
+                          " holds a different job:\n"),
+            std::string::npos)
+      << r.output;
+  EXPECT_NE(r.output.find("  filters: [\"gaussian\"] in the job, [\"lowpass\"] now\n"),
+            std::string::npos)
+      << r.output;
+  EXPECT_NE(r.output.find("  layout.kappa: 1.0 in the job, 1.5 now\n"), std::string::npos)
+      << r.output;
+  EXPECT_NE(r.output.find("add --force to discard it and start over"), std::string::npos);
+  EXPECT_EQ(slurp(out), first) << "a refused run must not touch the output";
+  // The input changed under the job.
+  std::string in = slurp(f.input);
+  in[in.size() - 10] = in[in.size() - 10] == '1' ? '2' : '1';
+  spit(f.input.string() + ".changed", in);
+  fs::rename(f.input.string() + ".changed", f.input);
+  r = e2e::run("-q" + base);
+  EXPECT_EQ(r.exit_code, 1);
+  EXPECT_NE(r.output.find("  input.hash: "), std::string::npos) << r.output;
+  r = e2e::run("-q" + base + " --force");
+  EXPECT_EQ(r.exit_code, 0) << r.output;
+  EXPECT_EQ(e2e::run("-q" + base + " --resume --force").exit_code, 2);
+  // A directory that is not a job is never cleared.
+  fs::create_directories(f.dir / "precious");
+  spit(f.dir / "precious" / "thesis.tex", "x");
+  r = e2e::run("-q run " + f.input.string() + " " + out.string() + " --job " +
+               (f.dir / "precious").string());
+  EXPECT_EQ(r.exit_code, 2);
+  EXPECT_TRUE(fs::exists(f.dir / "precious" / "thesis.tex"));
+}
+
+// R13 / R14: SIGINT ends a run within 2 s with exit 130 after journaling; the resume is
+// identical. A second process on a job that is in use is refused with the holder's pid.
+TEST(Resume, SigintStopsCleanlyAndASecondProcessIsRefused) {
+  Fixture f = make_fixture("sigint", 400000);
+  const fs::path ref = f.dir / "ref.ply";
+  ASSERT_EQ(run_to_end(f, ref, f.dir / "ref.job"), 0);
+  const fs::path out = f.dir / "out.ply", job = f.dir / "out.job", trace = f.dir / "trace";
+  int stopped = 0;
+  for (const char* phase : {"layout", "records", "filter"}) {
+    fs::remove(trace);
+    Child c(f.args(out, job), {{"SPECSTREAM_TRACE", trace.string()}}, f.dir / "log.txt");
+    while (c.running() && read_trace(trace).phase != phase)
+      std::this_thread::sleep_for(std::chrono::microseconds(200));
+    if (!c.running()) break;
+    // Meanwhile a second process on the same job is refused.
+    auto second = e2e::run("-q run " + f.input.string() + " " + out.string() + " --job " +
+                           job.string());
+    EXPECT_EQ(second.exit_code, 1);
+    EXPECT_NE(second.output.find("is in use by another specstream process (pid " +
+                                 std::to_string(c.pid()) + ")"),
+              std::string::npos)
+        << second.output;
+    const auto t0 = Clock::now();
+    c.signal(SIGINT);
+    const int code = c.wait();
+    const double s = std::chrono::duration<double>(Clock::now() - t0).count();
+    if (code == 0) break;  // it finished first
+    EXPECT_EQ(code, 130) << slurp(f.dir / "log.txt");
+    EXPECT_LT(s, 2.0) << "took " << s << " s to stop";
+    EXPECT_NE(slurp(f.dir / "log.txt").find("interrupted by SIGINT"), std::string::npos);
+    ++stopped;
+  }
+  EXPECT_GE(stopped, 2);
+  ASSERT_EQ(run_to_end(f, out, job), 0) << slurp(f.dir / "log.txt");
+  EXPECT_EQ(slurp(out), slurp(ref));
+}
