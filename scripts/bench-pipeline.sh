@@ -3,10 +3,16 @@
 # scans of the paper's model sizes (460,800 and 4,128,614 points), with points/s and peak
 # memory. Prints the table and writes it to docs/benchmarks/pipeline.md.
 #   scripts/bench-pipeline.sh [SIZES...]     (default: 460800 4128614)
+# SPECSTREAM=path/to/specstream uses that binary instead of building build/ first. The load
+# average before each run is recorded: on a shared machine the times scale with it.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-scripts/setup.sh build >/dev/null
-ss=build/bin/specstream
+if [ -n "${SPECSTREAM:-}" ]; then
+  ss=$SPECSTREAM
+else
+  scripts/setup.sh build >/dev/null
+  ss=build/bin/specstream
+fi
 work=${BENCH_DIR:-/tmp/specstream-bench}
 mkdir -p "$work"
 sizes=("$@")
@@ -15,6 +21,7 @@ reports=()
 for n in "${sizes[@]}"; do
   in="$work/bumpy-torus-$n.ply"
   [ -f "$in" ] || $ss -q generate --shape bumpy-torus --points "$n" --noise 0.001 --seed 1 --out "$in"
+  cut -d' ' -f1 /proc/loadavg > "$work/load-$n.txt"
   $ss -q filter "$in" "$work/out-$n.ply" --filter gaussian --report "$work/report-$n.json"
   reports+=("$work/report-$n.json")
 done
@@ -25,6 +32,8 @@ rows = [("Clustering", "clustering"), ("Patch merging", "patch_merging"), ("SDA"
         ("Total preprocess", "total_preprocess"), ("Spectral analysis", "spectral_analysis"),
         ("Inverse DFT", "inverse_dft"), ("Reconstruction", "reconstruction")]
 reps = [json.load(open(p)) for p in sys.argv[1:]]
+loads = [open(p.replace("report-", "load-").replace(".json", ".txt")).read().strip()
+         for p in sys.argv[1:]]
 out = []
 out.append("| stage (seconds) | " + " | ".join(f"{r['points_in']:,} points" for r in reps) + " |")
 out.append("|---|" + "---:|" * len(reps))
@@ -40,6 +49,7 @@ out.append("| whole command | " + " | ".join(f"{r['seconds']['total']:.2f}" for 
 out.append("| points/s (pipeline) | " + " | ".join(f"{r['points_in']/pipeline(r)/1e6:.2f} M" for r in reps) + " |")
 out.append("| peak memory | " + " | ".join(f"{r['peak_memory_bytes']/2**20:.0f} MiB" for r in reps) + " |")
 out.append("| SDA RMS / diagonal | " + " | ".join(f"{100*r['sda_rms_relative_to_diagonal']:.4f}%" for r in reps) + " |")
+out.append("| load average before the run | " + " | ".join(loads) + " |")
 table = "\n".join(out)
 print(table)
 doc = ["# Pipeline benchmark (the paper's Table 1)", "",
