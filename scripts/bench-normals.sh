@@ -62,7 +62,11 @@ thr="$work/throughput.txt"
 sizes="5000000"
 [[ $large == 1 ]] && sizes="$sizes 50000000"
 for n in $sizes; do
-  "$bench" make-store bumpy-torus "$n" 0.0005 "$work/in-$n.store"
+  # sigma = 0.05 % of the diagonal at 5 M points, scaled with the spacing (1 / sqrt(n)) so every
+  # size has the same noise relative to its spacing (about twice it): at a fixed fraction of
+  # the diagonal 50 M points would be a shell of noise six spacings thick, and no plane.
+  noise="$(python3 -c "print(0.0005 * (5e6 / $n) ** 0.5)")"
+  "$bench" make-store bumpy-torus "$n" "$noise" "$work/in-$n.store"
   /usr/bin/time -v "$cli" normals "$work/in-$n.store" "$work/out-$n.store" \
     --report "$work/r-$n.json" 2>"$work/time-$n.txt" >/dev/null || { cat "$work/time-$n.txt"; exit 1; }
   python3 - "$n" "$work/r-$n.json" "$work/time-$n.txt" >>"$thr" <<'EOF'
@@ -111,8 +115,9 @@ if ref:
         print(f"| {name} | {k} | {int(n):,} | {float(med):.2f}° | {float(p95):.2f}° | {float(same):.1f} % | {comp} | {unc} |")
 print("\n## Throughput and peak memory\n")
 print("`specstream normals IN.store OUT.store` (default `--memory 1GiB`, k = 48, blocks of 65 536 "
-      "points, propagation) on a generated bumpy torus without normals, sigma = 0.05 %, points in "
-      "random order. Peak private = largest RssAnon sampled; max RSS from `/usr/bin/time -v` "
+      "points, propagation) on a generated bumpy torus without normals, points in random order, "
+      "sigma = 0.05 % of the diagonal at 5 M points and scaled like the spacing (1/sqrt(n)) for "
+      "other sizes. Peak private = largest RssAnon sampled; max RSS from `/usr/bin/time -v` "
       "(includes mapped store pages).\n")
 print("| points | k | blocks | wall s | points/s (wall) | points per CPU s | peak private | max RSS | BSP s | estimate s | orient s | write s | components | unconfident | CPU use |")
 print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
