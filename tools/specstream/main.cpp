@@ -8,6 +8,7 @@
 #include "command.hpp"
 #include "specstream/core/error.hpp"
 #include "specstream/core/interrupt.hpp"
+#include "specstream/core/progress.hpp"
 
 namespace specstream::cli {
 
@@ -29,7 +30,9 @@ int main(int argc, char** argv) {
   app.set_version_flag("--version", std::string("specstream ") + SPECSTREAM_VERSION);
   app.require_subcommand(1);
   app.fallthrough();
-  app.add_flag("-q,--quiet", cli::global_options().quiet, "No progress output");
+  // Set before any subcommand callback runs, so every command's progress reporters are quiet.
+  app.add_flag("-q,--quiet", cli::global_options().quiet, "No progress output")
+      ->each([](const std::string&) { set_progress_quiet(true); });
   app.add_option("--threads", cli::global_options().threads,
                  "Worker threads (default: all cores)")
       ->check(CLI::NonNegativeNumber);
