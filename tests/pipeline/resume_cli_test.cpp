@@ -326,7 +326,9 @@ TEST(Resume, EveryInjectedIoFailureIsAClearErrorAndTheResumeCompletesIdentically
       EXPECT_NE(log.find(f.dir.string()), std::string::npos) << k.op << ":" << n << "\n" << log;
       // Nothing partial under the final name (a failure after the rename, e.g. the fsync of
       // the directory, leaves the complete file).
-      if (fs::exists(out)) EXPECT_EQ(slurp(out), ref_bytes) << "partial " << out;
+      if (fs::exists(out)) {
+        EXPECT_EQ(slurp(out), ref_bytes) << "partial " << out;
+      }
       // Resume without the fault.
       Child r(args(out, job), {}, f.dir / "log.txt");
       const int rc = r.wait();
@@ -404,7 +406,8 @@ TEST(Resume, DamageToJournaledFilesIsDetectedAndRedone) {
        },
        "patches.rec is damaged"},
       {"partial output", "filter:30",
-       [&] { flip_bit(fs::path(out.string() + ".partial"), 600); }, ""},
+       [&] { flip_bit(fs::path(out.string() + ".partial"), 600); },
+       "cannot continue from unit"},
       {"journal tail torn", "records:30",
        [&] {
          const auto p = job / "journal.log";
@@ -429,17 +432,12 @@ TEST(Resume, DamageToJournaledFilesIsDetectedAndRedone) {
       EXPECT_NE(log.find(c.note), std::string::npos) << c.name << "\n" << log;
       if (log.find(c.note) != std::string::npos) ++detected;
     }
-    // A text/PLY body has no checksums of its own: a flipped bit in the partial output is
-    // not detected, but every point after the last checkpoint is rewritten and the bit
-    // before it stays flipped, which the comparison below shows.
-    if (std::string(c.name) == "partial output") {
-      EXPECT_NE(slurp(out), ref_bytes) << "the flipped bit should still be there";
-      continue;
-    }
+    // The partial output (a PLY body, no checksums of its own) is checked against the hash
+    // its writer's checkpoint recorded: the flipped bit is found and the filtering redone.
     EXPECT_EQ(slurp(out), ref_bytes) << c.name;
   }
   std::printf("%d of %zu kinds of damage detected on resume, each redone to identical output\n",
-              detected, cases.size() - 1);
+              detected, cases.size());
 }
 
 // A job directory made for another job is refused with what differs; --force starts over;
@@ -525,6 +523,63 @@ TEST(Resume, SigintStopsCleanlyAndASecondProcessIsRefused) {
     ++stopped;
   }
   EXPECT_GE(stopped, 2);
+  ASSERT_EQ(run_to_end(f, out, job), 0) << slurp(f.dir / "log.txt");
+  EXPECT_EQ(slurp(out), slurp(ref));
+}
+
+// R5: a real full disk. The job directory and the output live on a small tmpfs (needs root;
+// skipped otherwise). (1) Too little space up front: refused before any work, saying how much
+// is needed. (2) The disk fills while the job runs: one clear "No space left on device" error
+// naming a file, exit 1 (never a SIGBUS), no partial output under its final name; after space
+// is freed the resume completes byte-identically.
+TEST(Resume, RealDiskFullIsAClearErrorAndTheResumeCompletesAfterSpaceIsFreed) {
+  if (geteuid() != 0) GTEST_SKIP() << "needs root to mount a tmpfs";
+  Fixture f = make_fixture("diskfull", 300000);
+  const fs::path ref = f.dir / "ref.ply";
+  ASSERT_EQ(run_to_end(f, ref, f.dir / "ref.job"), 0) << slurp(f.dir / "log.txt");
+  const fs::path mnt = f.dir / "small";
+  fs::create_directories(mnt);
+  const std::string mount_cmd = "mount -t tmpfs -o size=4M tmpfs '" + mnt.string() + "' 2>&1";
+  if (std::system(mount_cmd.c_str()) != 0) GTEST_SKIP() << "cannot mount a tmpfs here";
+  struct Unmount {
+    fs::path m;
+    ~Unmount() { [[maybe_unused]] int r = std::system(("umount '" + m.string() + "'").c_str()); }
+  } unmount{mnt};
+  const fs::path out = mnt / "out.ply", job = mnt / "out.job";
+  // (1) refused up front
+  Child small(f.args(out, job), {}, f.dir / "log.txt");
+  EXPECT_EQ(small.wait(), 1);
+  const std::string log1 = slurp(f.dir / "log.txt");
+  EXPECT_NE(log1.find("not enough disk space in " + job.string() + ": the job needs about "),
+            std::string::npos)
+      << log1;
+  // (2) enough space to start; then the disk is filled once the BSP build starts
+  ASSERT_EQ(std::system(("mount -o remount,size=256M '" + mnt.string() + "'").c_str()), 0);
+  const fs::path trace = f.dir / "trace", filler = mnt / "filler";
+  Child c(f.args(out, job), {{"SPECSTREAM_TRACE", trace.string()}}, f.dir / "log.txt");
+  while (c.running() && read_trace(trace).phase != "bsp")
+    std::this_thread::sleep_for(std::chrono::microseconds(200));
+  ASSERT_TRUE(c.running());
+  {
+    // Take every free byte but a little.
+    std::ofstream fill(filler, std::ios::binary);
+    std::string mib(1 << 20, 'z');
+    for (int i = 0; i < 512 && fill.write(mib.data(), mib.size()); ++i) {
+    }
+  }
+  const auto t_full = Clock::now();
+  const int code = c.wait();
+  const double seconds = std::chrono::duration<double>(Clock::now() - t_full).count();
+  const std::string log2 = slurp(f.dir / "log.txt");
+  ASSERT_NE(code, 0) << "the run did not notice the full disk";
+  EXPECT_EQ(code, 1) << log2;
+  EXPECT_NE(log2.find("No space left on device"), std::string::npos) << log2;
+  EXPECT_NE(log2.find(mnt.string()), std::string::npos) << log2;
+  EXPECT_LT(seconds, 5.0);
+  EXPECT_FALSE(fs::exists(out));
+  std::printf("disk full: exit %d after %.2f s: %s", code, seconds,
+              log2.substr(log2.find("specstream: error")).c_str());
+  fs::remove(filler);
   ASSERT_EQ(run_to_end(f, out, job), 0) << slurp(f.dir / "log.txt");
   EXPECT_EQ(slurp(out), slurp(ref));
 }
