@@ -490,7 +490,7 @@ TEST(Resume, RefusesAnotherJobsDirectoryAndSaysWhatDiffers) {
   EXPECT_TRUE(fs::exists(f.dir / "precious" / "thesis.tex"));
 }
 
-// R13 / R14: SIGINT ends a run within 2 s with exit 130 after journaling; the resume is
+// R13 / R14: SIGINT / SIGTERM end a run within 2 s with exit 130 / 143 after journaling; the resume is
 // identical. A second process on a job that is in use is refused with the holder's pid.
 TEST(Resume, SigintStopsCleanlyAndASecondProcessIsRefused) {
   Fixture f = make_fixture("sigint", 400000);
@@ -498,7 +498,9 @@ TEST(Resume, SigintStopsCleanlyAndASecondProcessIsRefused) {
   ASSERT_EQ(run_to_end(f, ref, f.dir / "ref.job"), 0);
   const fs::path out = f.dir / "out.ply", job = f.dir / "out.job", trace = f.dir / "trace";
   int stopped = 0;
-  for (const char* phase : {"layout", "records", "filter"}) {
+  const std::vector<std::pair<const char*, int>> stops = {
+      {"layout", SIGINT}, {"records", SIGTERM}, {"filter", SIGINT}};
+  for (const auto& [phase, sig] : stops) {
     fs::remove(trace);
     Child c(f.args(out, job), {{"SPECSTREAM_TRACE", trace.string()}}, f.dir / "log.txt");
     while (c.running() && read_trace(trace).phase != phase)
@@ -513,13 +515,15 @@ TEST(Resume, SigintStopsCleanlyAndASecondProcessIsRefused) {
               std::string::npos)
         << second.output;
     const auto t0 = Clock::now();
-    c.signal(SIGINT);
+    c.signal(sig);
     const int code = c.wait();
     const double s = std::chrono::duration<double>(Clock::now() - t0).count();
     if (code == 0) break;  // it finished first
-    EXPECT_EQ(code, 130) << slurp(f.dir / "log.txt");
+    EXPECT_EQ(code, 128 + sig) << slurp(f.dir / "log.txt");
     EXPECT_LT(s, 2.0) << "took " << s << " s to stop";
-    EXPECT_NE(slurp(f.dir / "log.txt").find("interrupted by SIGINT"), std::string::npos);
+    EXPECT_NE(slurp(f.dir / "log.txt")
+                  .find(sig == SIGINT ? "interrupted by SIGINT" : "interrupted by SIGTERM"),
+              std::string::npos);
     ++stopped;
   }
   EXPECT_GE(stopped, 2);
@@ -582,4 +586,39 @@ TEST(Resume, RealDiskFullIsAClearErrorAndTheResumeCompletesAfterSpaceIsFreed) {
   fs::remove(filler);
   ASSERT_EQ(run_to_end(f, out, job), 0) << slurp(f.dir / "log.txt");
   EXPECT_EQ(slurp(out), slurp(ref));
+}
+
+// R2: whitebox kill points: every phase killed at its first, middle and last item (the BSP at
+// its start), one job all along; every point is reached and survived, and the output is
+// byte-identical.
+TEST(Resume, KilledAtTheFirstMiddleAndLastItemOfEveryPhase) {
+  const uint64_t points = kSanitized ? 60000 : 200000;
+  Fixture f = make_fixture("whitebox", points);
+  const fs::path ref = f.dir / "ref.ply";
+  ASSERT_EQ(run_to_end(f, ref, f.dir / "ref.job", {}, {"--report", (f.dir / "ref.json").string()}),
+            0);
+  const auto report = nlohmann::json::parse(slurp(f.dir / "ref.json"));
+  std::vector<std::string> kill_points;
+  for (const auto& p : report["phases"]) {
+    const std::string name = p["phase"];
+    const uint64_t n = name == "import" ? points : p["items"].get<uint64_t>();
+    if (name == "bsp") {
+      kill_points.push_back("bsp:0");
+      continue;
+    }
+    for (uint64_t at : {uint64_t(1), std::max<uint64_t>(1, n / 2), std::max<uint64_t>(1, n - 1)})
+      kill_points.push_back(name + ":" + std::to_string(at));
+  }
+  const fs::path out = f.dir / "out.ply", job = f.dir / "out.job";
+  int survived = 0;
+  for (const auto& kp : kill_points) {
+    const int code = run_to_end(f, out, job, {{"SPECSTREAM_KILL_AT", kp}});
+    EXPECT_EQ(code, 128 + SIGKILL) << "kill point " << kp << " was never reached";
+    if (code == 128 + SIGKILL) ++survived;
+  }
+  ASSERT_EQ(run_to_end(f, out, job), 0) << slurp(f.dir / "log.txt");
+  EXPECT_EQ(slurp(out), slurp(ref));
+  std::printf("%zu kill points (first, middle, last item of each phase): %d reached and "
+              "survived\n",
+              kill_points.size(), survived);
 }
