@@ -27,17 +27,23 @@ std::string BlobWriter::finish() {
   return std::move(data_);
 }
 
-BlobReader::BlobReader(const std::string& blob, uint32_t tag, std::string what)
-    : blob_(blob), what_(std::move(what)) {
+uint32_t check_blob_envelope(const std::string& blob, const std::string& what) {
+  auto fail = [&](const std::string& why) { throw FormatError(what + ": " + why); };
   if (blob.size() < kHeader + kTrailer) fail("truncated (" + std::to_string(blob.size()) + " bytes)");
   if (std::memcmp(blob.data(), kMagic, 4) != 0) fail("bad magic");
   uint64_t stored;
   std::memcpy(&stored, blob.data() + blob.size() - kTrailer, 8);
   if (stored != xxh64(blob.data(), blob.size() - kTrailer, 0)) fail("checksum mismatch");
-  uint32_t version, got_tag;
+  uint32_t version, tag;
   std::memcpy(&version, blob.data() + 4, 4);
-  std::memcpy(&got_tag, blob.data() + 8, 4);
+  std::memcpy(&tag, blob.data() + 8, 4);
   if (version != kVersion) fail("unsupported version " + std::to_string(version));
+  return tag;
+}
+
+BlobReader::BlobReader(const std::string& blob, uint32_t tag, std::string what)
+    : blob_(blob), what_(std::move(what)) {
+  const uint32_t got_tag = check_blob_envelope(blob, what_);
   if (got_tag != tag) fail("not the expected kind of state (tag " + std::to_string(got_tag) + ")");
   pos_ = kHeader;
   end_ = blob.size() - kTrailer;

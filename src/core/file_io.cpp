@@ -4,12 +4,19 @@
 #include <sys/stat.h>
 #include <unistd.h>
 
+#include <algorithm>
 #include <array>
 #include <atomic>
+#include <cstdio>
 #include <cstdlib>
 #include <cstring>
 #include <filesystem>
 #include <mutex>
+
+#define XXH_STATIC_LINKING_ONLY  // XXH64_state_t's definition, to keep it inside StreamingHash
+#include <xxhash.h>
+
+#include <cinttypes>
 
 #include "specstream/core/checksum.hpp"
 #include "specstream/core/error.hpp"
@@ -269,14 +276,41 @@ void make_dirs(const std::string& dir) {
   if (ec) throw IoError("create directory", dir, ec.value());
 }
 
+// ---- streaming hash ------------------------------------------------------------------------
+static_assert(sizeof(XXH64_state_t) <= 96 && alignof(XXH64_state_t) <= 8,
+              "StreamingHash::state_ is too small for this xxHash");
+
+void StreamingHash::reset() {
+  XXH64_reset(reinterpret_cast<XXH64_state_t*>(state_), 0);
+}
+
+void StreamingHash::update(const void* data, size_t n) {
+  if (n) XXH64_update(reinterpret_cast<XXH64_state_t*>(state_), data, n);
+}
+
+uint64_t StreamingHash::digest() const {
+  return XXH64_digest(reinterpret_cast<const XXH64_state_t*>(state_));
+}
+
+namespace {
+std::string hex64(uint64_t v) {
+  char buf[24];
+  std::snprintf(buf, sizeof buf, "%016" PRIx64, v);
+  return buf;
+}
+}  // namespace
+
+// ---- atomic file ---------------------------------------------------------------------------
 AtomicFile::AtomicFile(std::string final_path, size_t buffer_bytes, std::string temp_path)
     : final_path_(std::move(final_path)), temp_path_(std::move(temp_path)), buffer_(buffer_bytes) {
   if (temp_path_.empty()) temp_path_ = final_path_ + ".tmp." + std::to_string(::getpid());
   if (int e = fault_check(Op::Open)) throw IoError("create", temp_path_, e);
+  // Read-write: a checkpoint after a pwrite() may re-read the file to re-hash it.
   do {
-    fd_ = ::open(temp_path_.c_str(), O_WRONLY | O_CREAT | O_TRUNC | O_CLOEXEC, 0644);
+    fd_ = ::open(temp_path_.c_str(), O_RDWR | O_CREAT | O_TRUNC | O_CLOEXEC, 0644);
   } while (fd_ < 0 && errno == EINTR);
   if (fd_ < 0) throw IoError("create", temp_path_, errno);
+  durable_.hash = hash_.digest();
 }
 
 AtomicFile::~AtomicFile() {
@@ -286,17 +320,31 @@ AtomicFile::~AtomicFile() {
 
 std::unique_ptr<AtomicFile> AtomicFile::reopen(std::string final_path, std::string temp_path,
                                                uint64_t size, size_t buffer_bytes) {
+  return reopen_impl(std::move(final_path), std::move(temp_path), size, std::nullopt,
+                     buffer_bytes);
+}
+
+std::unique_ptr<AtomicFile> AtomicFile::reopen(std::string final_path, std::string temp_path,
+                                               const Durable& durable, size_t buffer_bytes) {
+  return reopen_impl(std::move(final_path), std::move(temp_path), durable.size, durable.hash,
+                     buffer_bytes);
+}
+
+std::unique_ptr<AtomicFile> AtomicFile::reopen_impl(std::string final_path,
+                                                    std::string temp_path, uint64_t size,
+                                                    const std::optional<uint64_t>& hash,
+                                                    size_t buffer_bytes) {
   // Built through the private path of the constructor's members: no file is created here.
   std::unique_ptr<AtomicFile> f(new AtomicFile());
   f->final_path_ = std::move(final_path);
   f->temp_path_ = std::move(temp_path);
   f->buffer_.resize(buffer_bytes);
-  // Until the size checks pass, a failure must not delete the other process's temporary.
+  // Until the checks pass, a failure must not delete the other process's temporary.
   f->abandoned_ = true;
   const std::string& tp = f->temp_path_;
   if (int e = fault_check(Op::Open)) throw IoError("open", tp, e);
   do {
-    f->fd_ = ::open(tp.c_str(), O_WRONLY | O_CLOEXEC);
+    f->fd_ = ::open(tp.c_str(), O_RDWR | O_CLOEXEC);
   } while (f->fd_ < 0 && errno == EINTR);
   if (f->fd_ < 0) throw IoError("open (to resume)", tp, errno);
   struct stat st{};
@@ -308,24 +356,61 @@ std::unique_ptr<AtomicFile> AtomicFile::reopen(std::string final_path, std::stri
     throw FormatError::in_file(tp, "cannot resume: the temporary holds " + std::to_string(have) +
                                        " bytes but the checkpoint recorded " +
                                        std::to_string(size) + " durable bytes (truncated?)");
+  if (hash) {
+    // Checked before anything is cut off, so a refused temporary stays as it was (an older
+    // checkpoint with a shorter durable prefix may still be usable).
+    f->hash_file(size);
+    const uint64_t now = f->hash_.digest();
+    if (now != *hash)
+      throw FormatError::in_file(
+          tp, "cannot resume: the first " + std::to_string(size) +
+                  " bytes of the temporary changed since the checkpoint (xxh64 " + hex64(*hash) +
+                  " recorded, " + hex64(now) + " now)");
+    f->hash_valid_ = true;
+  } else {
+    f->hash_valid_ = false;  // nothing known about the prefix; the next checkpoint may re-hash
+  }
   if (have > size) truncate_fd(f->fd_, size, tp);
   if (::lseek(f->fd_, static_cast<off_t>(size), SEEK_SET) < 0) throw IoError("seek", tp, errno);
   f->size_ = size;
+  f->durable_.size = size;
+  f->durable_.hash = hash;
   f->dir_synced_ = true;  // it was found by name: its entry is already there
   f->abandoned_ = false;
   return f;
+}
+
+void AtomicFile::hash_file(uint64_t size) {
+  // The write buffer is empty whenever this runs (after flush(), or before the first write);
+  // a tiny one is not used, so that a 0-byte buffer cannot stall the loop.
+  std::vector<char> own;
+  if (buffer_.size() < (64u << 10)) own.resize(64u << 10);
+  std::vector<char>& buf = own.empty() ? buffer_ : own;
+  hash_.reset();
+  for (uint64_t at = 0; at < size;) {
+    const size_t k = static_cast<size_t>(std::min<uint64_t>(buf.size(), size - at));
+    pread_all(fd_, buf.data(), k, at, temp_path_);
+    hash_.update(buf.data(), k);
+    at += k;
+  }
 }
 
 uint64_t AtomicFile::checkpoint() {
   if (committed_ || abandoned_ || fd_ < 0)
     throw Error("cannot checkpoint '" + temp_path_ + "': the file is already closed");
   flush();
+  if (!hash_valid_ && size_ <= kRehashLimit) {
+    hash_file(size_);
+    hash_valid_ = true;
+  }
   fsync_fd(fd_, temp_path_);
   if (!dir_synced_) {
     const std::string dir = std::filesystem::path(temp_path_).parent_path().string();
     fsync_dir(dir.empty() ? "." : dir);
     dir_synced_ = true;
   }
+  durable_.size = size_;
+  durable_.hash = hash_valid_ ? std::optional<uint64_t>(hash_.digest()) : std::nullopt;
   return size_;
 }
 
@@ -353,12 +438,19 @@ void AtomicFile::write(const void* data, size_t n) {
     std::memcpy(buffer_.data() + buffered_, p, n);
     buffered_ += n;
   }
+  if (hash_valid_) hash_.update(p, n);  // after the write: a failed one is not hashed
   size_ += n;
 }
 
 void AtomicFile::pwrite(const void* data, size_t n, uint64_t offset) {
   flush();
   pwrite_all(fd_, data, n, offset, temp_path_);
+  // Bytes written exactly at the end extend the hashed prefix; anything else rewrites bytes
+  // already hashed (or leaves a hole), which the streaming hash cannot follow.
+  if (offset == size_ && hash_valid_)
+    hash_.update(data, n);
+  else if (n > 0)
+    hash_valid_ = false;
   if (offset + n > size_) size_ = offset + n;
   // Keep the append position at the end of the file.
   if (::lseek(fd_, static_cast<off_t>(size_), SEEK_SET) < 0) throw IoError("seek", temp_path_, errno);

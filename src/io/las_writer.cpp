@@ -7,7 +7,10 @@
 // spool through AtomicFile. Up to kBatch points are kept in memory and never touch the spool,
 // so small files are one pass. The spool is removed on commit or destruction; a killed process
 // leaves it beside its temporary, which is what makes the writer resumable: a checkpoint
-// spills the points held in memory, fsyncs the spool and records the count and the bounds.
+// spills the points held in memory, fsyncs the spool and records the count, the bounds and the
+// xxHash64 of the spool's bytes (kept streaming as they are written, so no re-reading); a
+// resume re-reads the spool once and refuses one that changed while the job was stopped, which
+// would otherwise turn into silently wrong points.
 //
 // Scale: one scale for all three axes, the smallest power of ten >= extent / 2e9 and at least
 // 1e-9 (extent = the largest side of the bounding box), so every coordinate fits an int32 and
@@ -19,6 +22,7 @@
 #include <unistd.h>
 
 #include <cmath>
+#include <cstdio>
 #include <cstring>
 
 #include "io/readers.hpp"
@@ -89,6 +93,7 @@ class LasWriter final : public PointWriter {
       o.put<uint64_t>(written_);
       for (int a = 0; a < 3; ++a) o.put(lo_[a]);
       for (int a = 0; a < 3; ++a) o.put(hi_[a]);
+      o.put<uint64_t>(spool_hash_.digest());
       return o.seal(kStateTag, kStateVersion);
     } catch (...) {
       failed_ = true;
@@ -168,7 +173,7 @@ class LasWriter final : public PointWriter {
   size_t record_length() const { return colour_ ? 26 : 20; }
 
   static constexpr const char* kStateTag = "SSLASCK1";
-  static constexpr uint32_t kStateVersion = 1;
+  static constexpr uint32_t kStateVersion = 2;  // 2: with the spool's hash
 
   uint64_t fingerprint() const {
     const std::string desc = std::string("las") + char('0' + colour_) + char('0' + intensity_) +
@@ -183,6 +188,7 @@ class LasWriter final : public PointWriter {
     written_ = in.get<uint64_t>();
     for (int a = 0; a < 3; ++a) lo_[a] = in.get<double>();
     for (int a = 0; a < 3; ++a) hi_[a] = in.get<double>();
+    const uint64_t spool_hash = in.get<uint64_t>();
     in.done();
     if ((count_ && written_ > *count_) || written_ > UINT32_MAX)
       in.fail("more points written than announced");
@@ -201,6 +207,25 @@ class LasWriter final : public PointWriter {
       throw FormatError::in_file(spool_name_, "cannot resume: the spool holds " +
                                                   std::to_string(st.st_size) + " bytes but the "
                                                   "checkpoint recorded " + std::to_string(need));
+    // The spooled points are checked before anything is cut off (a refused spool stays as it
+    // was for an older checkpoint). One read of the spool, on resume only.
+    std::vector<char> buf(size_t(1) << 20);
+    for (uint64_t at = 0; at < need;) {
+      const size_t k = static_cast<size_t>(std::min<uint64_t>(buf.size(), need - at));
+      fileio::pread_all(spool_fd_, buf.data(), k, at, spool_name_);
+      spool_hash_.update(buf.data(), k);
+      at += k;
+    }
+    if (spool_hash_.digest() != spool_hash) {
+      char rec[24], now[24];
+      std::snprintf(rec, sizeof rec, "%016llx", static_cast<unsigned long long>(spool_hash));
+      std::snprintf(now, sizeof now, "%016llx",
+                    static_cast<unsigned long long>(spool_hash_.digest()));
+      throw FormatError::in_file(spool_name_, "cannot resume: the first " +
+                                                  std::to_string(need) + " bytes of the spool "
+                                                  "changed since the checkpoint (xxh64 " + rec +
+                                                  " recorded, " + now + " now)");
+    }
     if (uint64_t(st.st_size) > need) fileio::truncate_fd(spool_fd_, need, spool_name_);
     if (::lseek(spool_fd_, off_t(need), SEEK_SET) < 0) throw IoError("seek", spool_name_, errno);
     abandoned_ = false;
@@ -215,6 +240,7 @@ class LasWriter final : public PointWriter {
       spool_named_ = true;
     }
     fileio::write_all(spool_fd_, memory_.data(), memory_.size() * kSpoolRecord, spool_name_);
+    spool_hash_.update(memory_.data(), memory_.size() * kSpoolRecord);
     spooled_ += memory_.size();
     memory_.clear();
   }
@@ -291,6 +317,7 @@ class LasWriter final : public PointWriter {
   bool spool_named_ = false;  // the spool exists under spool_name_ (ours to remove)
   bool abandoned_ = false;
   bool spool_dir_synced_ = false;
+  fileio::StreamingHash spool_hash_;  // of the spool's bytes [0, spooled_ * kSpoolRecord)
   double lo_[3] = {HUGE_VAL, HUGE_VAL, HUGE_VAL}, hi_[3] = {-HUGE_VAL, -HUGE_VAL, -HUGE_VAL};
   double scale_ = 1e-9;
 };

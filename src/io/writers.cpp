@@ -7,8 +7,10 @@
 // trailing spaces as whitespace.
 //
 // Resumable: the body is appended in order and only the header count (unknown-count PLY) is
-// patched at the end, so a checkpoint is just the durable length and the count written; a
-// resumed writer cuts the temporary back to that length and appends the rest.
+// patched at the end (in commit(), never before a checkpoint), so a checkpoint is the durable
+// length, the xxHash64 of those bytes (AtomicFile's streaming hash) and the count written; a
+// resumed writer re-reads and checks the durable prefix once (a temporary damaged while the
+// job was stopped is a FormatError naming it), cuts the rest off and appends from there.
 #include <unistd.h>
 
 #include <charconv>
@@ -75,11 +77,14 @@ class WriterBase : public PointWriter {
   std::string checkpoint() override {
     if (failed_) throw Error("cannot checkpoint '" + path_ + "': an earlier write failed");
     try {
-      const uint64_t durable = file_->checkpoint();
+      file_->checkpoint();
+      const fileio::AtomicFile::Durable& d = file_->durable();
       fileio::StateOut o;
       o.put<uint64_t>(fingerprint_);
       o.put<uint64_t>(written_);
-      o.put<uint64_t>(durable);
+      o.put<uint64_t>(d.size);
+      o.put<uint8_t>(d.hash ? 1 : 0);
+      o.put<uint64_t>(d.hash.value_or(0));
       return o.seal(kStateTag, kStateVersion);
     } catch (...) {
       failed_ = true;  // a failed fsync is final
@@ -94,7 +99,9 @@ class WriterBase : public PointWriter {
 
  protected:
   static constexpr const char* kStateTag = "SSIOWCK1";
-  static constexpr uint32_t kStateVersion = 1;
+  // Version 2 added the hash of the durable bytes (version 1 states are refused: the phase
+  // that wrote them starts over).
+  static constexpr uint32_t kStateVersion = 2;
 
   // Called by the derived constructor once it knows its header: a fresh file gets the header,
   // a resumed one (state != nullptr) is reopened at its durable length.
@@ -114,10 +121,15 @@ class WriterBase : public PointWriter {
     if (in.get<uint64_t>() != fingerprint_)
       in.fail("it was taken by a writer with another format, options or point count");
     written_ = in.get<uint64_t>();
-    const uint64_t durable = in.get<uint64_t>();
+    fileio::AtomicFile::Durable durable;
+    durable.size = in.get<uint64_t>();
+    const uint8_t has_hash = in.get<uint8_t>();
+    const uint64_t hash = in.get<uint64_t>();
     in.done();
+    if (has_hash > 1) in.fail("bad hash flag");
+    if (has_hash) durable.hash = hash;
     if (count_ && written_ > *count_) in.fail("more points written than announced");
-    if (durable < header.size()) in.fail("durable length is shorter than the header");
+    if (durable.size < header.size()) in.fail("durable length is shorter than the header");
     const std::string temp =
         temp_path_.empty() ? path_ + ".tmp." + std::to_string(::getpid()) : temp_path_;
     file_ = fileio::AtomicFile::reopen(path_, temp, durable);

@@ -193,11 +193,7 @@ JobLock::~JobLock() {
 }
 
 // ---- journal -----------------------------------------------------------------------------
-Journal::Journal(std::string job_dir) : dir_(std::move(job_dir)) {
-  path_ = (fs::path(dir_) / "journal.log").string();
-  fileio::make_dirs((fs::path(dir_) / "ckpt").string());
-  std::string text;
-  if (fs::exists(path_)) text = read_whole(path_);
+void Journal::parse(const std::string& text) {
   uint64_t good = 0;
   size_t pos = 0;
   while (pos < text.size()) {
@@ -212,6 +208,26 @@ Journal::Journal(std::string job_dir) : dir_(std::move(job_dir)) {
   for (size_t i = good; i < text.size(); ++i)
     if (text[i] == '\n') ++dropped_;
   if (good < text.size() && dropped_ == 0) dropped_ = 1;
+  read_bytes_ = text.size();
+  good_bytes_ = good;
+}
+
+Journal::Journal(std::string job_dir, ReadOnly) : dir_(std::move(job_dir)), read_only_(true) {
+  path_ = (fs::path(dir_) / "journal.log").string();
+  if (fs::exists(path_)) parse(read_whole(path_));
+}
+
+void Journal::check_writable() const {
+  if (read_only_ || fd_ < 0) throw Error(path_ + ": the journal was opened read-only");
+}
+
+Journal::Journal(std::string job_dir) : dir_(std::move(job_dir)) {
+  path_ = (fs::path(dir_) / "journal.log").string();
+  fileio::make_dirs((fs::path(dir_) / "ckpt").string());
+  std::string text;
+  if (fs::exists(path_)) text = read_whole(path_);
+  parse(text);
+  const uint64_t good = good_bytes_;
   fd_ = ::open(path_.c_str(), O_WRONLY | O_CREAT | O_CLOEXEC, 0644);
   if (fd_ < 0) throw IoError("open", path_, errno);
   if (good < text.size()) {
@@ -269,6 +285,7 @@ std::optional<Journal::Loaded> Journal::latest(const std::string& phase) const {
 }
 
 void Journal::append_line(const JournalEntry& e) {
+  check_writable();
   const std::string line = line_of(e);
   fileio::write_all(fd_, line.data(), line.size(), path_);
   fileio::fsync_fd(fd_, path_);
@@ -276,6 +293,7 @@ void Journal::append_line(const JournalEntry& e) {
 }
 
 void Journal::record(const std::string& phase, uint64_t unit, const std::string& blob, int keep) {
+  check_writable();
   JournalEntry e;
   e.phase = phase;
   e.unit = unit;
@@ -300,6 +318,7 @@ void Journal::record(const std::string& phase, uint64_t unit, const std::string&
 }
 
 void Journal::record_done(const std::string& phase, const std::string& blob) {
+  check_writable();
   JournalEntry e;
   e.phase = phase;
   e.unit = kPhaseDone;
@@ -320,6 +339,7 @@ void Journal::record_done(const std::string& phase, const std::string& blob) {
 }
 
 void Journal::reset_from(const std::string& phase, const std::vector<std::string>& order) {
+  check_writable();
   auto at = std::find(order.begin(), order.end(), phase);
   std::vector<std::string> dropped(at, order.end());
   std::vector<JournalEntry> keep;

@@ -10,6 +10,7 @@
 #include <fstream>
 #include <random>
 
+#include "specstream/core/checksum.hpp"
 #include "specstream/core/error.hpp"
 #include "specstream/core/file_io.hpp"
 #include "specstream/io/point_stream.hpp"
@@ -326,5 +327,171 @@ TEST(ReaderSkip, SkipEqualsReadAndDiscard) {
             << ext << " skip " << k << " point " << i;
       }
     }
+  }
+}
+
+namespace {
+
+void flip_bit_at(const std::string& path, uint64_t offset, int bit = 3) {
+  std::fstream f(path, std::ios::in | std::ios::out | std::ios::binary);
+  f.seekg(static_cast<std::streamoff>(offset));
+  char c = 0;
+  f.read(&c, 1);
+  c = static_cast<char>(c ^ (1 << bit));
+  f.seekp(static_cast<std::streamoff>(offset));
+  f.write(&c, 1);
+}
+
+}  // namespace
+
+// A bit flipped in the durable prefix of the temporary while the job was stopped (the text or
+// PLY body has no checksums of its own; the LAS spool neither) is refused on resume with a
+// FormatError naming the file, and the temporary is left as it was: flipping the bit back makes
+// the same state resume to a byte-identical output. A bit flipped after the durable prefix (in
+// work the checkpoint does not cover) is cut off and does not matter.
+TEST(WriterResume, BitFlippedInTheDurablePrefixIsRefused) {
+  int refused = 0, tried = 0;
+  for (const Case& c : kCases) {
+    const bool is_store = std::string(c.ext) == ".store";
+    const size_t n = c.points;
+    const std::vector<Point> pts = cloud(n, 71);
+    const std::vector<Point> junk = cloud(500, 72);
+    const std::string ref = reference(c, pts);
+    // A store resume re-checks whole chunks only, so the prefix must hold a full chunk.
+    const size_t split = is_store ? 66000 : n / 2;
+    const std::string dir = fresh_dir("flip");
+    const std::string out = dir + "/out" + c.ext, temp = dir + "/out.part";
+    const io::WriteOptions o = options_for(c, temp);
+    std::string victim = temp;
+    if (std::string(c.ext) == ".las") victim = temp + ".spool";
+    if (is_store) victim = temp + "/points.bin.tmp";
+    std::mt19937_64 rng(std::hash<std::string>()(c.name) + 1);
+    std::string state;
+    uint64_t durable = 0;
+    {
+      auto w = io::create_point_writer(out, o, count_for(c));
+      write_range(*w, pts, 0, split, rng);
+      state = w->checkpoint();
+      durable = fs::file_size(victim);
+      w->write(junk.data(), std::min(junk.size(), n - split));
+      (void)w->checkpoint();  // lost work, durable beyond the journaled checkpoint
+      w->abandon();
+    }
+    const uint64_t size_before = fs::file_size(victim);
+    // (The store's lost work stays in its unfinished chunk: nothing after the prefix.)
+    if (!is_store) {
+      ASSERT_GT(size_before, durable) << c.name;
+    }
+    // Early (a header byte), in the middle, and the last durable byte.
+    for (uint64_t at : {uint64_t(5), durable / 2, durable - 1}) {
+      if (is_store && at != durable / 2) continue;  // the store's chunk layout: a chunk byte
+      ++tried;
+      flip_bit_at(victim, at);
+      try {
+        io::resume_point_writer(out, o, count_for(c), state);
+        ADD_FAILURE() << c.name << ": a bit flipped at byte " << at << " of " << durable
+                      << " durable bytes was not noticed";
+      } catch (const FormatError& e) {
+        ++refused;
+        const std::string msg = e.what();
+        EXPECT_NE(msg.find(victim), std::string::npos) << msg;
+        if (!is_store) {
+          EXPECT_NE(msg.find("changed since the checkpoint"), std::string::npos) << msg;
+        }
+      }
+      EXPECT_EQ(fs::file_size(victim), size_before) << c.name << ": a refused resume cut the file";
+      flip_bit_at(victim, at);  // undo
+    }
+    // Damage after the durable prefix is cut off: the resume is accepted and the output exact.
+    if (!is_store) flip_bit_at(victim, durable + (size_before - durable) / 2);
+    auto w = io::resume_point_writer(out, o, count_for(c), state);
+    write_range(*w, pts, split, n, rng);
+    w->commit();
+    EXPECT_TRUE(output_bytes(out) == ref) << c.name << ": output differs from the reference";
+    EXPECT_EQ(entries(dir), 1u) << c.name;
+  }
+  std::printf("%d of %d flipped bits in durable prefixes refused on resume\n", refused, tried);
+  EXPECT_EQ(refused, tried);
+}
+
+// AtomicFile's checkpoint hash: equal to xxh64 of the durable bytes whatever the mix of
+// buffered, unbuffered and appending pwrite() calls; checkpoints never read the file back
+// (O(bytes written) in all); one read of the prefix on a checked reopen.
+TEST(AtomicFileHash, CheckpointHashIsTheHashOfTheDurableBytesWithoutRereading) {
+  const std::string dir = fresh_dir("afhash");
+  const std::string final_path = dir + "/f.bin", temp = dir + "/f.part";
+  std::mt19937_64 rng(81);
+  std::string data(3u << 20, '\0');
+  for (char& ch : data) ch = char(rng());
+  fileio::disarm_faults();  // resets the operation counts
+  uint64_t at = 0, checkpoints = 0;
+  {
+    fileio::AtomicFile f(final_path, 1 << 16, temp);
+    while (at < data.size()) {
+      const size_t k = std::min<size_t>(data.size() - at, rng() % 3 ? rng() % 5000 : rng() % 200000);
+      if (rng() % 7 == 0)
+        f.pwrite(data.data() + at, k, at);  // at the end: extends the hashed prefix
+      else
+        f.write(data.data() + at, k);
+      at += k;
+      if (rng() % 4 == 0) {
+        const uint64_t size = f.checkpoint();
+        ++checkpoints;
+        ASSERT_EQ(size, at);
+        ASSERT_TRUE(f.durable().hash.has_value());
+        ASSERT_EQ(*f.durable().hash, xxh64(data.data(), at, 0)) << "after " << at << " bytes";
+      }
+    }
+    (void)f.checkpoint();
+    EXPECT_EQ(fileio::op_count(fileio::Op::Read), 0u) << "a checkpoint read the file back";
+    f.abandon();
+  }
+  std::printf("%llu checkpoints over %zu bytes, 0 bytes read back\n",
+              static_cast<unsigned long long>(checkpoints), data.size());
+  const fileio::AtomicFile::Durable d{data.size(), xxh64(data.data(), data.size(), 0)};
+  fileio::disarm_faults();
+  auto f = fileio::AtomicFile::reopen(final_path, temp, d, 1 << 20);
+  EXPECT_EQ(fileio::op_count(fileio::Op::Read), 3u) << "one read of the 3 MiB prefix, 1 MiB at a time";
+  f->write("tail", 4);
+  (void)f->checkpoint();
+  const std::string all = data + "tail";
+  ASSERT_TRUE(f->durable().hash.has_value());
+  EXPECT_EQ(*f->durable().hash, xxh64(all.data(), all.size(), 0));
+  f->commit();
+  EXPECT_TRUE(read_bytes(final_path) == all);
+}
+
+// pwrite() into bytes already hashed (header patching): a small file is re-hashed once at the
+// next checkpoint and checked as usual; above kRehashLimit the checkpoint records no hash and
+// a reopen cannot check the prefix (and says nothing).
+TEST(AtomicFileHash, PatchingTheHeaderBeforeACheckpoint) {
+  const std::string dir = fresh_dir("afpatch");
+  for (uint64_t size : {uint64_t(100000), fileio::AtomicFile::kRehashLimit + 4096}) {
+    const std::string final_path = dir + "/f.bin", temp = dir + "/f.part";
+    std::string data(size, 'a');
+    fileio::AtomicFile::Durable d;
+    {
+      fileio::AtomicFile f(final_path, 1 << 20, temp);
+      f.write(data.data(), data.size());
+      f.pwrite("HEAD", 4, 0);
+      data.replace(0, 4, "HEAD");
+      (void)f.checkpoint();
+      d = f.durable();
+      f.abandon();
+    }
+    const bool small = size <= fileio::AtomicFile::kRehashLimit;
+    ASSERT_EQ(d.hash.has_value(), small) << size;
+    if (small) {
+      EXPECT_EQ(*d.hash, xxh64(data.data(), data.size(), 0));
+    }
+    flip_bit_at(temp, size / 2);
+    if (small) {
+      EXPECT_THROW(fileio::AtomicFile::reopen(final_path, temp, d), FormatError);
+    } else {
+      auto f = fileio::AtomicFile::reopen(final_path, temp, d);  // unchecked, as documented
+      EXPECT_FALSE(f->durable().hash.has_value());
+      f->abandon();
+    }
+    fs::remove(temp);
   }
 }

@@ -43,6 +43,11 @@ class BlobWriter {
   std::string data_;
 };
 
+// Checks a blob's envelope only (length, magic, version, checksum) and returns its kind tag;
+// throws FormatError ("<what>: ...") like BlobReader. For tools that check files whose
+// contents they do not decode (`specstream verify`).
+uint32_t check_blob_envelope(const std::string& blob, const std::string& what);
+
 class BlobReader {
  public:
   // Throws FormatError ("<what>: ...") if the magic, version, tag or checksum is wrong.

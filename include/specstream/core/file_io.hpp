@@ -11,8 +11,20 @@
 //
 // Resumable outputs: a job passes a fixed temporary name, calls checkpoint() at each unit
 // boundary (flush + fsync; returns the durable length it journals), and after a kill a new
-// process calls AtomicFile::reopen(final, temp, durable_length) to cut off whatever the killed
+// process calls AtomicFile::reopen(final, temp, durable) to cut off whatever the killed
 // process wrote after its last checkpoint and append from there.
+//
+// Damage while stopped: a text/PLY body has no checksums of its own, so AtomicFile keeps a
+// streaming xxHash64 of every byte appended (O(bytes written), no re-reading) and checkpoint()
+// records it beside the durable length (durable()). reopen() given that hash re-reads the
+// durable prefix once and refuses a temporary that changed since the checkpoint, so a bit
+// flipped in it while the job was stopped is a FormatError naming the file, never a silently
+// wrong output. pwrite() into bytes already hashed (header patching) invalidates the streaming
+// hash: the next checkpoint() re-hashes the file if it is at most kRehashLimit bytes, else it
+// records no hash and a resume skips the check. No writer of this project patches before a
+// checkpoint: the PLY writer without a known count patches its header in commit() only, the
+// LAS writer writes its file only in commit(), the text writers never patch; the store and
+// patch-record writers resume without the hash (their chunks and records carry checksums).
 #pragma once
 
 #include <cerrno>
@@ -55,9 +67,33 @@ uint64_t file_size(const std::string& path);
 // Creates `dir` and its parents if needed; throws IoError if it cannot.
 void make_dirs(const std::string& dir);
 
+// ---- streaming checksum ------------------------------------------------------------------
+// xxHash64 (seed 0) fed in pieces: digest() equals xxh64() of the concatenated pieces. A plain
+// value (no allocation), copyable.
+class StreamingHash {
+ public:
+  StreamingHash() { reset(); }
+  void reset();
+  void update(const void* data, size_t n);
+  uint64_t digest() const;
+
+ private:
+  alignas(8) unsigned char state_[96];  // XXH64_state_t (size checked in file_io.cpp)
+};
+
 // ---- atomic output file ------------------------------------------------------------------
 class AtomicFile {
  public:
+  // What a checkpoint made durable: the length of the temporary and the xxHash64 of those
+  // bytes (nullopt: not known, see the comment at the top; a resume then skips the check).
+  struct Durable {
+    uint64_t size = 0;
+    std::optional<uint64_t> hash;
+  };
+  // checkpoint() re-hashes a file whose streaming hash a pwrite() invalidated only up to this
+  // size (one re-read, after which the streaming hash is valid again).
+  static constexpr uint64_t kRehashLimit = uint64_t(8) << 20;
+
   // `temp_path` empty: "<final>.tmp.<pid>". A resumable job passes a fixed name so that a
   // later process finds the temporary again (AtomicFile::reopen). An existing file there is
   // truncated (a fresh start).
@@ -70,6 +106,12 @@ class AtomicFile {
   // whatever was written after the checkpoint) and appends from there.
   static std::unique_ptr<AtomicFile> reopen(std::string final_path, std::string temp_path,
                                             uint64_t size, size_t buffer_bytes = 1 << 20);
+  // The same, and when `durable.hash` is set, first re-reads [0, durable.size) and throws
+  // FormatError naming the temporary ("... changed since the checkpoint (xxh64 ...)") if its
+  // hash differs; the temporary is then left as it was. Cost: one read of the durable prefix.
+  static std::unique_ptr<AtomicFile> reopen(std::string final_path, std::string temp_path,
+                                            const Durable& durable,
+                                            size_t buffer_bytes = 1 << 20);
   AtomicFile(const AtomicFile&) = delete;
   AtomicFile& operator=(const AtomicFile&) = delete;
 
@@ -82,6 +124,9 @@ class AtomicFile {
   // temporary's name survives a power loss too); returns its size, the durable length a job
   // journals and later passes to reopen().
   uint64_t checkpoint();
+  // The length and hash the last checkpoint() made durable (size 0, hash of nothing, before
+  // the first): what a resumable writer stores in its state for reopen().
+  const Durable& durable() const { return durable_; }
   // Closes the file and forgets the temporary WITHOUT removing it: what a killed process
   // leaves behind (tests use it to simulate a kill). Buffered bytes are discarded.
   void abandon();
@@ -91,6 +136,11 @@ class AtomicFile {
 
  private:
   AtomicFile() = default;
+  static std::unique_ptr<AtomicFile> reopen_impl(std::string final_path, std::string temp_path,
+                                                 uint64_t size, const std::optional<uint64_t>& hash,
+                                                 size_t buffer_bytes);
+  // Hashes [0, size) of the file as it is on disk (into hash_), through buffer_.
+  void hash_file(uint64_t size);
   void flush();
   std::string final_path_, temp_path_;
   int fd_ = -1;
@@ -100,6 +150,9 @@ class AtomicFile {
   bool committed_ = false;
   bool abandoned_ = false;
   bool dir_synced_ = false;  // the temporary's directory entry is durable (first checkpoint)
+  StreamingHash hash_;       // of bytes [0, size_) while hash_valid_
+  bool hash_valid_ = true;
+  Durable durable_;
 };
 
 // ---- checkpoint state blobs ---------------------------------------------------------------

@@ -69,12 +69,21 @@ class Journal {
   // Opens DIR/journal.log (creating it), reads every valid line and cuts off a torn or damaged
   // tail (counted in dropped_lines()).
   explicit Journal(std::string job_dir);
+  // Reads DIR/journal.log as it is and changes nothing (creates no file or directory, cuts no
+  // tail): for `specstream verify`. record(), record_done() and reset_from() throw Error.
+  struct ReadOnly {};
+  Journal(std::string job_dir, ReadOnly);
   ~Journal();
   Journal(const Journal&) = delete;
   Journal& operator=(const Journal&) = delete;
 
   const std::vector<JournalEntry>& entries() const { return entries_; }
   uint64_t dropped_lines() const { return dropped_; }
+  // Length of journal.log as read, and of its valid prefix (the lines in entries()); they
+  // differ when a torn or damaged tail was found, which begins at byte good_bytes(), on line
+  // entries().size() + 1.
+  uint64_t read_bytes() const { return read_bytes_; }
+  uint64_t good_bytes() const { return good_bytes_; }
 
   bool phase_done(const std::string& phase) const;
   // The completed units of a phase, oldest first.
@@ -101,10 +110,14 @@ class Journal {
 
  private:
   void append_line(const JournalEntry& e);
+  void parse(const std::string& text);  // fills entries_, dropped_, read_bytes_, good_bytes_
+  void check_writable() const;
   std::string dir_, path_;
   int fd_ = -1;
+  bool read_only_ = false;
   std::vector<JournalEntry> entries_;
   uint64_t dropped_ = 0;
+  uint64_t read_bytes_ = 0, good_bytes_ = 0;
 };
 
 }  // namespace specstream::pipeline
