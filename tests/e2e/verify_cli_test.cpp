@@ -141,6 +141,7 @@ TEST(Verify, CleanStoreJobsAndFilePass) {
   EXPECT_EQ(j.exit_code, 0) << j.output;
   EXPECT_NE(j.output.find("filter done"), std::string::npos) << j.output;
   EXPECT_NE(j.output.find("patches.rec belongs to points.store"), std::string::npos) << j.output;
+  EXPECT_EQ(j.output.find("DAMAGED"), std::string::npos) << j.output;
   EXPECT_TRUE(snapshot(d.done_job) == before) << "verify changed the job directory";
 
   // The killed job: unfinished filter phase with its checkpoints and partial output.
@@ -154,6 +155,10 @@ TEST(Verify, CleanStoreJobsAndFilePass) {
   const std::string filter_state = report["details"]["state"]["filter"];
   EXPECT_EQ(filter_state.rfind("unit ", 0), 0u) << filter_state;
   EXPECT_GE(report["details"]["checkpoints"]["checked"].get<int>(), 1);
+  bool partial_checked = false;
+  for (const auto& line : report["checked"])
+    partial_checked |= line.get<std::string>().find("killed.ply.partial: the ") == 0;
+  EXPECT_TRUE(partial_checked) << k.output;
 
   auto f = verify(d.input);
   EXPECT_EQ(f.exit_code, 0) << f.output;
@@ -231,6 +236,23 @@ TEST(Verify, AFlippedBitIsReportedNamingTheFile) {
               std::string::npos)
         << c.name << "\n" << r.output;
   }
+  // The output's temporary of the killed job (a PLY body: no checksums of its own) against
+  // the hash its newest filter checkpoint recorded.
+  {
+    const fs::path partial = d.dir / "killed.ply.partial";
+    ASSERT_TRUE(fs::exists(partial));
+    flip_bit(partial, 600);
+    auto r = verify(d.killed_job);
+    flip_bit(partial, 600);  // undo: the killed job is shared by the tests
+    EXPECT_EQ(r.exit_code, 1) << r.output;
+    EXPECT_NE(r.output.find("DAMAGED  " + partial.string() + ": the first "), std::string::npos)
+        << r.output;
+    EXPECT_NE(r.output.find("changed since checkpoint ckpt/filter-"), std::string::npos)
+        << r.output;
+    EXPECT_NE(r.output.find("a resume starts the filter phase over"), std::string::npos)
+        << r.output;
+  }
+
   // The same through --json, and a standalone store.
   const fs::path job = copy_of(d.done_job, "damaged.job");
   flip_bit(job / "patches.rec", fs::file_size(job / "patches.rec") / 2);

@@ -46,6 +46,11 @@ using nlohmann::ordered_json;
 // The kind tag of the per-block patch summaries (layout/summary-NNNNNN.bin); the same value as
 // the engine's, which writes them.
 constexpr uint32_t kTagSummary = 0x4d555350;  // "PSUM"
+// The kind tag of the engine's filter checkpoints (u32 patches done, u64 refits, the output
+// writer's state), and the tags of the writer states whose durable bytes carry a hash.
+constexpr uint32_t kTagFilter = 0x544c4946;  // "FILT"
+constexpr const char* kTextWriterState = "SSIOWCK1";  // PLY / XYZ: version 2 has the hash
+constexpr const char* kLasWriterState = "SSLASCK1";   // LAS spool: version 2 has the hash
 const std::vector<std::string> kPhases = {"import", "bsp", "layout", "records", "filter"};
 
 struct VerifyOptions {
@@ -320,6 +325,126 @@ void verify_records(const std::string& path, const store::StoreReader* points, R
   }
 }
 
+// ---- partial output ------------------------------------------------------------------------
+// What a filter checkpoint says is durable in the output's temporary: the file, its length and
+// the xxh64 of those bytes; nullopt when its writer keeps no such hash (a store output, which
+// its own chunk checksums cover) or the hash is not known. Throws FormatError for a state of
+// an unknown format or version.
+struct DurablePrefix {
+  std::string file;
+  uint64_t size = 0, hash = 0;
+};
+
+std::optional<DurablePrefix> durable_prefix(const std::string& blob, const std::string& what,
+                                            const std::string& temp) {
+  BlobReader r(blob, kTagFilter, what);
+  r.u32();
+  r.u64();
+  const std::string ws = r.str();
+  r.expect_end();
+  if (ws.compare(0, 8, kTextWriterState) == 0) {
+    fileio::StateIn in(ws, kTextWriterState, 2, what);
+    in.get<uint64_t>();  // fingerprint
+    in.get<uint64_t>();  // points written
+    DurablePrefix d{temp, in.get<uint64_t>(), 0};
+    const uint8_t has_hash = in.get<uint8_t>();
+    d.hash = in.get<uint64_t>();
+    in.done();
+    if (!has_hash) return std::nullopt;
+    return d;
+  }
+  if (ws.compare(0, 8, kLasWriterState) == 0) {
+    fileio::StateIn in(ws, kLasWriterState, 2, what);
+    in.get<uint64_t>();  // fingerprint
+    const uint64_t written = in.get<uint64_t>();
+    for (int k = 0; k < 6; ++k) in.get<double>();  // bounds
+    DurablePrefix d{temp + ".spool", written * 32, in.get<uint64_t>()};
+    in.done();
+    return d;
+  }
+  return std::nullopt;
+}
+
+// xxh64 of the first `size` bytes of a file (nullopt if it is shorter).
+std::optional<uint64_t> prefix_hash(const std::string& path, uint64_t size) {
+  const int fd = fileio::open_for_read(path);
+  fileio::StreamingHash h;
+  std::vector<char> buf(size_t(1) << 20);
+  uint64_t got = 0;
+  try {
+    while (got < size) {
+      const size_t want = static_cast<size_t>(std::min<uint64_t>(buf.size(), size - got));
+      const size_t n = fileio::read_some(fd, buf.data(), want, path);
+      if (n == 0) break;
+      h.update(buf.data(), n);
+      got += n;
+    }
+  } catch (...) {
+    fileio::close_fd(fd);
+    throw;
+  }
+  fileio::close_fd(fd);
+  if (got < size) return std::nullopt;
+  return h.digest();
+}
+
+// An unfinished filter phase: the output's temporary must still hold the bytes its newest
+// usable checkpoint recorded (a PLY or text body has no checksums of its own; this is the
+// check a resume makes).
+void verify_partial_output(const pipeline::Journal& journal, const std::string& dir,
+                           const std::string& output, Report& rep) {
+  if (output.empty() || journal.phase_done("filter")) return;
+  const auto units = journal.units("filter");
+  if (units.empty()) return;
+  const std::string temp = output + ".partial";
+  std::optional<uint64_t> usable;  // the newest unit whose prefix matches
+  std::string first_problem, problem_file;
+  bool checked = false;
+  for (auto it = units.rbegin(); it != units.rend(); ++it) {
+    auto blob = journal.load(*it);
+    if (!blob) continue;  // deleted as usual, or damaged (reported with the checkpoints)
+    const std::string what = (fs::path(dir) / it->file).string();
+    std::optional<DurablePrefix> d;
+    try {
+      d = durable_prefix(*blob, what, temp);
+    } catch (const FormatError& e) {
+      rep.warnings.push_back("cannot check " + temp + " against " + it->file + ": " + e.what());
+      return;
+    }
+    if (!d) return;  // nothing to check (a store output, or no hash recorded)
+    checked = true;
+    std::error_code ec;
+    std::string problem;
+    if (!fs::is_regular_file(d->file, ec)) {
+      problem = "missing";
+    } else if (auto h = prefix_hash(d->file, d->size); !h) {
+      problem = "holds fewer than the " + std::to_string(d->size) + " bytes checkpoint " +
+                it->file + " recorded";
+    } else if (*h != d->hash) {
+      problem = "the first " + std::to_string(d->size) + " bytes changed since checkpoint " +
+                it->file + " (xxh64 " + hex(d->hash) + " recorded, " + hex(*h) + " now)";
+    }
+    if (problem.empty()) {
+      usable = it->unit;
+      if (first_problem.empty()) {
+        rep.ok(fs::path(d->file).filename().string() + ": the " + std::to_string(d->size) +
+               " bytes checkpoint " + it->file + " made durable are unchanged");
+        return;
+      }
+      break;
+    }
+    if (first_problem.empty()) {
+      first_problem = problem;
+      problem_file = d->file;
+    }
+    if (problem == "missing") break;
+  }
+  if (!checked || first_problem.empty()) return;
+  rep.bad(problem_file, "", first_problem + "; a resume " +
+                        (usable ? "continues from the older filter unit " + std::to_string(*usable)
+                                : std::string("starts the filter phase over")));
+}
+
 void verify_job(const std::string& dir, Report& rep) {
   rep.kind = "job";
   auto path_of = [&](const std::string& name) { return (fs::path(dir) / name).string(); };
@@ -410,6 +535,8 @@ void verify_job(const std::string& dir, Report& rep) {
   } else if (done("records")) {
     expect("patches.rec", "records");
   }
+
+  if (have_journal) verify_partial_output(journal, dir, output, rep);
 
   // The job's state per the journal.
   ordered_json state = ordered_json::object();
