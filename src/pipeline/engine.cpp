@@ -945,7 +945,8 @@ MemoryPlan plan_memory(uint64_t budget, int threads) {
   MemoryPlan m;
   m.chunk_cache = budget / 8;
   m.surface_cache = budget / 8;
-  m.bsp_buffers = budget / 3;
+  // The BSP build runs alone (no cache of the later phases is alive yet): half the budget.
+  m.bsp_buffers = budget / 2;
   // A patch in flight holds its points and its neighbours' candidate points (about 4 MiB for
   // 4,000-point patches with a dozen neighbours); keep the pipeline full but inside a quarter
   // of the budget.
