@@ -411,7 +411,7 @@ void verify_partial_output(const pipeline::Journal& journal, const std::string& 
       rep.warnings.push_back("cannot check " + temp + " against " + it->file + ": " + e.what());
       return;
     }
-    if (!d) return;  // nothing to check (a store output, or no hash recorded)
+    if (!d || d->size == 0) return;  // nothing to check (a store output, no hash, no bytes)
     checked = true;
     std::error_code ec;
     std::string problem;
