@@ -747,15 +747,20 @@ FilterReport phase_filter(Ctx& c, const std::string& output, const spectral::Fil
     std::vector<uint64_t> overlap_ids;
   };
   detail::LruCache<Surface> surfaces(c.plan.surface_cache);
-  auto make_surface = [&](uint32_t id) {
+  // From a record already read (the patch's own, which it needs anyway for its ranges and
+  // neighbours: one read and one decompression per patch instead of two).
+  auto surface_from = [&](layout::PatchRecord& r) {
     auto s = std::make_shared<Surface>();
-    layout::PatchRecord r;
-    records.read(id, r);
     thread_local spectral::Spectrum spectrum;
     spectral::FftEngine::instance().forward(r.grid, spectrum, c.params.spectral.boundary);
     filtered_surface(prepared_from(r), spectrum, r.weight, chain, s->surface);
-    s->overlap_ids = std::move(r.overlap_ids);
+    s->overlap_ids = std::move(r.overlap_ids);  // (the caller needs no more than ranges and neighbours)
     return std::shared_ptr<const Surface>(std::move(s));
+  };
+  auto make_surface = [&](uint32_t id) {
+    layout::PatchRecord r;
+    records.read(id, r);
+    return surface_from(r);
   };
   auto surface_bytes = [](const Surface& s) {
     return sizeof(Surface) + 4 * (s.surface.height.h.capacity() + s.surface.weight.h.capacity()) +
@@ -822,9 +827,9 @@ FilterReport phase_filter(Ctx& c, const std::string& output, const spectral::Fil
       [&](uint32_t id) {
         auto out = std::make_shared<Out>();
         out->id = id;
-        auto home = surfaces.get(id, [&] { return make_surface(id); }, surface_bytes);
         layout::PatchRecord r;
-        records.read(id, r);  // for the interior range and the neighbour list
+        records.read(id, r);  // the interior range and the neighbour list, and the surface
+        auto home = surfaces.get(id, [&] { return surface_from(r); }, surface_bytes);
         std::vector<std::shared_ptr<const Surface>> nbs;
         nbs.reserve(r.neighbours.size());
         for (uint32_t nb : r.neighbours)
