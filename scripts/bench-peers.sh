@@ -13,6 +13,8 @@
 #   PEERS_SKIP      method tags not to run at sizes above 1M, e.g. "cgal-bilateral cgal-hierarchy"
 #   MLS_SWEEP       PCL MLS search radii in mean spacings, swept at sizes up to 1M (default
 #                   "2 3 4 6"); larger sizes reuse the best multiple found for that surface
+#   SS_SWEEP        specstream gaussian wavelengths swept besides the default 4s, at sizes up to
+#                   1M (default "6s 8s"); larger sizes reuse the best one of that surface
 #   PEERS_REPORT_ONLY=1  rewrite the tables from the results already in BENCH_DIR
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -24,6 +26,7 @@ sizes=("$@"); [ ${#sizes[@]} -eq 0 ] && sizes=(1000000)
 shapes=${PEERS_SHAPES:-"bumpy-torus terrain bumpy-torus-blur"}
 skip=" ${PEERS_SKIP:-} "
 mls_sweep=${MLS_SWEEP:-"2 3 4 6"}
+ss_sweep=${SS_SWEEP:-"6s 8s"}
 noise=0.002
 blur=0.01
 k=24
@@ -62,6 +65,7 @@ timed() {
 }
 # skipped N TAG: true when TAG is listed in PEERS_SKIP and N is above 1M.
 skipped() { [ "$1" -gt 1000000 ] && [[ "$skip" == *" $2 "* ]]; }
+rms_of() { python3 -c "import json; print(json.load(open('$1'))['truth']['distance']['rms'])"; }
 count_of() { python3 -c "import json; print(json.load(open('$1'))['points_out'])"; }
 
 for n in "${sizes[@]}"; do
@@ -88,6 +92,30 @@ for n in "${sizes[@]}"; do
     timed "$p-ss-gaussian" $ss -q filter "$in" "$work/$p-ss-gaussian.ply" --filter gaussian \
       --report "$work/$p-ss-gaussian.json"
     row "$shape" smooth ss-gaussian "specstream filter gaussian"; tags+=(ss-gaussian)
+    # specstream's filter width, swept like PCL's radius (the default 4s plus SS_SWEEP); the
+    # best RMS distance to the truth is the row the peers are set against.
+    if [ "$n" -le 1000000 ] || [ ! -f "$work/$shape-ss-best.txt" ]; then
+      $ss -q compare "$work/$p-ss-gaussian.ply" --truth "$gen" --json > "$work/$p-ss-gaussian-truth.json"
+      printf '4s\t%s\n' "$(rms_of "$work/$p-ss-gaussian-truth.json")" > "$work/$shape-ss-sweep.tsv"
+      for w in $ss_sweep; do
+        timed "$p-ss-gaussian-w$w" $ss -q filter "$in" "$work/$p-ss-gaussian-w$w.ply" \
+          --filter "gaussian:wavelength=$w" --report "$work/$p-ss-gaussian-w$w.json"
+        $ss -q compare "$work/$p-ss-gaussian-w$w.ply" --truth "$gen" --json \
+          > "$work/$p-ss-gaussian-w$w-truth.json"
+        printf '%s\t%s\n' "$w" "$(rms_of "$work/$p-ss-gaussian-w$w-truth.json")" \
+          >> "$work/$shape-ss-sweep.tsv"
+      done
+      best=$(sort -t$'\t' -k2,2g "$work/$shape-ss-sweep.tsv" | head -1 | cut -f1)
+      src=ss-gaussian; [ "$best" != 4s ] && src=ss-gaussian-w$best
+      for f in ply out time json; do cp "$work/$p-$src.$f" "$work/$p-ss-gaussian-best.$f"; done
+      echo "$best" > "$work/$shape-ss-best.txt"
+    else
+      best=$(cat "$work/$shape-ss-best.txt")
+      timed "$p-ss-gaussian-best" $ss -q filter "$in" "$work/$p-ss-gaussian-best.ply" \
+        --filter "gaussian:wavelength=$best" --report "$work/$p-ss-gaussian-best.json"
+    fi
+    row "$shape" smooth ss-gaussian-best "specstream filter gaussian:wavelength=$best (best of sweep)"
+    tags+=(ss-gaussian-best)
     if [ "$shape" != "$base" ]; then
       # Restoration with the generator's blur width (model units = W x diagonal).
       bsig=$(python3 -c "import json; d=json.load(open('$work/$p-input-truth.json'))['truth']['distance']; print('%.6g' % ($blur * d['rms'] / d['rms_rel']))")

@@ -56,7 +56,7 @@ HEAD = ("| size | surface | method | points | wall s | algorithm s | peak MiB | 
 
 rows_files = sorted(glob.glob(f"{work}/*-rows.tsv"), key=lambda f: int(os.path.basename(f).split("-")[0]))
 tables = {"smooth": [HEAD], "sub10": [HEAD], "sub5": [HEAD]}
-short, loads, sweeps, params = [], [], [], []
+short, loads, sweeps, ss_sweeps, params = [], [], [], [], []
 sizes = []
 for rf in rows_files:
     n = int(os.path.basename(rf).split("-")[0])
@@ -73,6 +73,11 @@ for rf in rows_files:
             shapes.append(shape)
     for shape in shapes:
         p = f"{n}-{shape}"
+        try:  # a surface whose run has not finished is left out
+            measure_all = [measure(p, r[2]) for r in rows if r[0] == shape]
+        except (OSError, KeyError, ValueError) as e:
+            print(f"report.py: {p} left out (incomplete: {e})", file=sys.stderr)
+            continue
         inp = load(f"{work}/{p}-input-truth.json")["truth"]
         d, a = inp["distance"], inp["normal_angle_deg"]
         tables["smooth"].append(
@@ -83,7 +88,12 @@ for rf in rows_files:
             trows = [r for r in rows if r[0] == shape and r[1] == task]
             if not trows:
                 continue
-            ref_tag = "ss-gaussian" if task == "smooth" else f"ss-{task}"
+            # Peers are set against specstream's best filter width when it was swept (as PCL's
+            # radius is), else against its default.
+            ref_tag = f"ss-{task}"
+            if task == "smooth":
+                ref_tag = ("ss-gaussian-best" if any(r[2] == "ss-gaussian-best" for r in trows)
+                           else "ss-gaussian")
             ref = measure(p, ref_tag)
             for _, _, tag, label in trows:
                 m = measure(p, tag)
@@ -125,6 +135,17 @@ for rf in rows_files:
             extra = f", {float(kv['leaf_spacings']):.2f} mean spacings" if "leaf_spacings" in kv else ""
             params.append(f"- {n/1e6:g} M {shape} {task} {label}: parameter {float(kv['param']):.6g}"
                           f"{extra} after {kv['probes']} probes ({kv['search_seconds']} s of search)")
+        ss_sweep = f"{work}/{shape}-ss-sweep.tsv"
+        if n <= 1000000 and os.path.exists(ss_sweep):
+            best = open(f"{work}/{shape}-ss-best.txt").read().strip()
+            lines = [f"| {shape} | gaussian wavelength | wall s | algorithm s | RMS to truth | "
+                     "max to truth | normal RMS |", "|---|---:|---:|---:|---:|---:|---:|"]
+            for w, _rms in (l.split("\t") for l in open(ss_sweep) if l.strip()):
+                m = measure(p, "ss-gaussian" if w == "4s" else f"ss-gaussian-w{w}")
+                mark = " **(chosen)**" if w == best else ""
+                lines.append(f"| {n/1e6:g} M | {w}{mark} | {m['wall']:.1f} | {m['alg']:.2f} | "
+                             f"{m['rms']:.3g} | {m['max']:.3g} | {m['nrms']:.2f}° |")
+            ss_sweeps.append("\n".join(lines))
         sweep_file = f"{work}/{shape}-mls-sweep.tsv"
         if n <= 1000000 and os.path.exists(sweep_file):
             best = open(f"{work}/{shape}-mls-best.txt").read().strip()
@@ -167,6 +188,7 @@ fields = {
     "sub10": "\n".join(tables["sub10"]),
     "sub5": "\n".join(tables["sub5"]),
     "sweeps": "\n\n".join(sweeps) if sweeps else "(no sweep in this run)",
+    "ss_sweeps": "\n\n".join(ss_sweeps) if ss_sweeps else "(no sweep in this run)",
     "params": "\n".join(params),
     "loads": "\n".join(loads),
     "short": "\n".join(short) if short else "- nowhere in this run.",
@@ -176,5 +198,5 @@ for key, val in fields.items():
     doc = doc.replace("@" + key + "@", str(val))
 open(out_md, "w").write(doc)
 print(fields["smooth"] + "\n\n" + fields["sub10"] + "\n\n" + fields["sub5"] + "\n\n" +
-      fields["sweeps"] + "\n\n" + fields["params"] + "\n\n" + fields["loads"] + "\n\n" +
+      fields["sweeps"] + "\n\n" + fields["ss_sweeps"] + "\n\n" + fields["params"] + "\n\n" + fields["loads"] + "\n\n" +
       fields["short"])
