@@ -15,6 +15,7 @@
 #                   "2 3 4 6"); larger sizes reuse the best multiple found for that surface
 #   SS_SWEEP        specstream gaussian wavelengths swept besides the default 4s, at sizes up to
 #                   1M (default "6s 8s"); larger sizes reuse the best one of that surface
+#   PEERS_FIX_SIGNS=0    keep the signs `specstream normals --keep-orientation` gives
 #   PEERS_REPORT_ONLY=1  rewrite the tables from the results already in BENCH_DIR
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -86,6 +87,12 @@ for n in "${sizes[@]}"; do
     [ -f "$gen" ] || $ss -q generate --shape "$base" --points "$n" --noise "$noise" $extra \
       --seed 1 --out "$gen"
     [ -f "$in" ] || $ss -q normals "$gen" "$in" --keep-orientation --in-core
+    # --keep-orientation left some signs opposite to the exact normals (0.8% on the 1 M torus,
+    # 11% on the 1 M terrain, 51% on the 4 M torus), so the signs are set here from GEN
+    # (PEERS_FIX_SIGNS=0 skips this, as in the first 1 M pass).
+    if [ "${PEERS_FIX_SIGNS:-1}" != 0 ] && [ ! -f "$in.signed" ]; then
+      /usr/bin/python3 "$root/bench/peers/orient_like.py" "$in" "$gen" > "$in.signed"
+    fi
     $ss -q compare "$in" --truth "$gen" --json > "$work/$p-input-truth.json"
     tags=()
     # --- Smoothing ---
