@@ -158,6 +158,20 @@ uint64_t op_count(Op op) {
   return s.counts[static_cast<int>(op)];
 }
 
+std::string read_file(const std::string& path) {
+  const int fd = open_for_read(path);
+  std::string out;
+  char buf[1 << 16];
+  try {
+    while (size_t n = read_some(fd, buf, sizeof buf, path)) out.append(buf, n);
+  } catch (...) {
+    close_fd(fd);
+    throw;
+  }
+  close_fd(fd);
+  return out;
+}
+
 int open_for_read(const std::string& path) {
   if (int e = fault_check(Op::Open)) throw IoError("open", path, e);
   int fd;

@@ -98,7 +98,7 @@ PatchLayout build_layout(std::span<const Point> points, const LayoutParams& para
   if (n > size_t(UINT32_MAX) - 1) throw UsageError("layout: block too large for 32-bit ids");
 
   std::vector<Eigen::Vector3d> normals;
-  detail::resize_with_huge_pages(normals, n);
+  resize_with_huge_pages(normals, n);
   tbb::parallel_for(tbb::blocked_range<size_t>(0, n, 1 << 14), [&](const auto& r) {
     for (size_t i = r.begin(); i != r.end(); ++i) {
       const Point& q = points[i];
@@ -124,8 +124,8 @@ PatchLayout build_layout(std::span<const Point> points, const LayoutParams& para
   const bsp::BspTree& tree = out.bsp;
 
   std::vector<Eigen::Vector3d> nrm_ord, pos_ord;
-  detail::resize_with_huge_pages(nrm_ord, n);
-  detail::resize_with_huge_pages(pos_ord, n);
+  resize_with_huge_pages(nrm_ord, n);
+  resize_with_huge_pages(pos_ord, n);
   tbb::parallel_for(tbb::blocked_range<size_t>(0, n, 1 << 14), [&](const auto& r) {
     for (size_t k = r.begin(); k != r.end(); ++k) {
       const uint32_t i = tree.order[k];
@@ -205,7 +205,7 @@ PatchLayout build_layout(std::span<const Point> points, const LayoutParams& para
     out.leaves[l].patch = patch_id[root_of[l]];
     out.patches[out.leaves[l].patch].leaves.push_back(l);
   }
-  detail::resize_with_huge_pages(out.home_patch, n);
+  resize_with_huge_pages(out.home_patch, n);
   tbb::parallel_for(tbb::blocked_range<uint32_t>(0, npatches, 8), [&](const auto& r) {
     ConeScratch& s = cone_scratch();
     for (uint32_t pid = r.begin(); pid != r.end(); ++pid) {

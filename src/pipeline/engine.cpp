@@ -386,20 +386,6 @@ uint32_t decode_summaries(const std::string& blob, const std::string& what, uint
   return n;
 }
 
-std::string read_file_bytes(const std::string& path) {
-  const int fd = fileio::open_for_read(path);
-  std::string out;
-  char buf[1 << 16];
-  try {
-    while (size_t n = fileio::read_some(fd, buf, sizeof buf, path)) out.append(buf, n);
-  } catch (...) {
-    fileio::close_fd(fd);
-    throw;
-  }
-  fileio::close_fd(fd);
-  return out;
-}
-
 void write_file_atomic(const std::string& path, const std::string& bytes) {
   fileio::AtomicFile f(path);
   f.write(bytes.data(), bytes.size());
@@ -413,7 +399,7 @@ LayoutState load_summaries(const std::string& dir, uint32_t blocks) {
   while (b < blocks) {
     const std::string path = job_file(dir, summary_name(b));
     if (!fs::exists(path)) throw FormatError(path + ": missing");
-    const uint32_t n = decode_summaries(read_file_bytes(path), path, b, s);
+    const uint32_t n = decode_summaries(fileio::read_file(path), path, b, s);
     if (n == 0) throw FormatError(path + ": holds no blocks");
     b += n;
   }
@@ -987,7 +973,7 @@ RunReport run_job(const JobSpec& spec) {
   if (fs::exists(job_json_path)) {
     nlohmann::json recorded;
     try {
-      recorded = nlohmann::json::parse(read_file_bytes(job_json_path));
+      recorded = nlohmann::json::parse(fileio::read_file(job_json_path));
     } catch (const nlohmann::json::exception& e) {
       throw Error(job_json_path + ": damaged (" + e.what() +
                   "); add --force to discard the job and start over");

@@ -22,20 +22,6 @@ namespace specstream::pipeline {
 namespace fs = std::filesystem;
 namespace {
 
-std::string read_whole(const std::string& path) {
-  const int fd = fileio::open_for_read(path);
-  std::string out;
-  char buf[1 << 16];
-  try {
-    while (size_t n = fileio::read_some(fd, buf, sizeof buf, path)) out.append(buf, n);
-  } catch (...) {
-    fileio::close_fd(fd);
-    throw;
-  }
-  fileio::close_fd(fd);
-  return out;
-}
-
 uint64_t sample_hash(const std::string& path, uint64_t size) {
   constexpr uint64_t kEdge = 1ull << 20, kBlock = 64ull << 10, kBlocks = 62;
   const int fd = fileio::open_for_read(path);
@@ -112,7 +98,7 @@ InputFingerprint fingerprint_input(const std::string& path) {
   if (store::is_store(path)) {
     f.kind = "store";
     const std::string manifest = (fs::path(path) / store::kManifestName).string();
-    const std::string body = read_whole(manifest);
+    const std::string body = fileio::read_file(manifest);
     f.size = fileio::file_size((fs::path(path) / store::kPointsName).string());
     f.hash = xxh64(body.data(), body.size(), 0);
     struct stat st;
@@ -214,7 +200,7 @@ void Journal::parse(const std::string& text) {
 
 Journal::Journal(std::string job_dir, ReadOnly) : dir_(std::move(job_dir)), read_only_(true) {
   path_ = (fs::path(dir_) / "journal.log").string();
-  if (fs::exists(path_)) parse(read_whole(path_));
+  if (fs::exists(path_)) parse(fileio::read_file(path_));
 }
 
 void Journal::check_writable() const {
@@ -225,7 +211,7 @@ Journal::Journal(std::string job_dir) : dir_(std::move(job_dir)) {
   path_ = (fs::path(dir_) / "journal.log").string();
   fileio::make_dirs((fs::path(dir_) / "ckpt").string());
   std::string text;
-  if (fs::exists(path_)) text = read_whole(path_);
+  if (fs::exists(path_)) text = fileio::read_file(path_);
   parse(text);
   const uint64_t good = good_bytes_;
   fd_ = ::open(path_.c_str(), O_WRONLY | O_CREAT | O_CLOEXEC, 0644);
@@ -262,7 +248,7 @@ std::optional<std::string> Journal::load(const JournalEntry& e) const {
   if (!fs::is_regular_file(path, ec)) return std::nullopt;
   std::string blob;
   try {
-    blob = read_whole(path);
+    blob = fileio::read_file(path);
   } catch (const IoError&) {
     return std::nullopt;
   }

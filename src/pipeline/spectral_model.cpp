@@ -1,3 +1,4 @@
+#include "specstream/core/memory.hpp"
 #include "specstream/pipeline/spectral_model.hpp"
 
 #include "specstream/pipeline/patch_stages.hpp"
@@ -23,30 +24,6 @@ double seconds_since(Clock::time_point t0) {
 inline Eigen::Vector3d pos(const Point& p) { return {p.p[0], p.p[1], p.p[2]}; }
 
 
-// Large arrays that are filled once and then read: asking for transparent huge pages makes
-// them fault in 512 times fewer pages (page faults were a quarter of the in-core pipeline's
-// time on a virtual machine). Only a hint: where the kernel does not support it, nothing
-// changes. The vector is emptied and gets capacity n (reserve_...) or n value-initialised
-// elements (resize_...).
-template <class T>
-void reserve_with_huge_pages(std::vector<T>& v, size_t n) {
-  v.clear();
-  v.shrink_to_fit();
-  v.reserve(n);
-#ifdef MADV_HUGEPAGE
-  const size_t bytes = n * sizeof(T);
-  if (bytes >= (size_t(4) << 20)) {
-    const uintptr_t a = (reinterpret_cast<uintptr_t>(v.data()) + 4095) & ~uintptr_t(4095);
-    const uintptr_t e = (reinterpret_cast<uintptr_t>(v.data()) + bytes) & ~uintptr_t(4095);
-    if (e > a) madvise(reinterpret_cast<void*>(a), e - a, MADV_HUGEPAGE);
-  }
-#endif
-}
-template <class T>
-void resize_with_huge_pages(std::vector<T>& v, size_t n) {
-  reserve_with_huge_pages(v, n);
-  v.resize(n);
-}
 
 // Runs body(patch_id) over all patches in parallel, one patch per task.
 template <class Body>

@@ -91,20 +91,6 @@ std::string hex(uint64_t v) {
   return buf;
 }
 
-std::string read_all_bytes(const std::string& path) {
-  const int fd = fileio::open_for_read(path);
-  std::string out;
-  char buf[1 << 16];
-  try {
-    while (size_t n = fileio::read_some(fd, buf, sizeof buf, path)) out.append(buf, n);
-  } catch (...) {
-    fileio::close_fd(fd);
-    throw;
-  }
-  fileio::close_fd(fd);
-  return out;
-}
-
 std::string count_text(uint64_t n, const char* one, const char* many) {
   return std::to_string(n) + " " + (n == 1 ? one : many);
 }
@@ -138,7 +124,7 @@ std::optional<nlohmann::json> verify_json_file(const std::string& path, const st
                                                Report& rep) {
   if (!fs::exists(path)) return std::nullopt;
   try {
-    nlohmann::json j = nlohmann::json::parse(read_all_bytes(path));
+    nlohmann::json j = nlohmann::json::parse(fileio::read_file(path));
     rep.ok(name + ": parses");
     return j;
   } catch (const nlohmann::json::exception& e) {
@@ -155,7 +141,7 @@ void verify_journal(const pipeline::Journal& journal, const std::string& dir, Re
   if (journal.read_bytes() > journal.good_bytes()) {
     // Why the tail failed: a last line without its newline is a torn append (a kill while the
     // line was written); anything else is damage (a checksum that does not match).
-    const std::string text = read_all_bytes(path);
+    const std::string text = fileio::read_file(path);
     const uint64_t at = journal.good_bytes();
     const bool torn = at <= text.size() && text.find('\n', at) == std::string::npos;
     std::string msg = torn ? "torn last line (no end of line: the run was stopped while "
@@ -198,7 +184,7 @@ void verify_checkpoints(const pipeline::Journal& journal, const std::string& dir
     const std::string line = "journal line " + std::to_string(i + 1);
     std::string bytes;
     try {
-      bytes = read_all_bytes(path);
+      bytes = fileio::read_file(path);
     } catch (const Error& ex) {
       rep.bad(path, "", ex.what());
       continue;
@@ -264,7 +250,7 @@ void verify_summaries(const std::string& dir, bool layout_done,
     ++files;
     const std::string path = p.string();
     try {
-      const std::string bytes = read_all_bytes(path);
+      const std::string bytes = fileio::read_file(path);
       const uint32_t tag = check_blob_envelope(bytes, path);
       if (tag != kTagSummary)
         throw FormatError(path + ": not a patch summary (kind tag " + hex(tag).substr(8) + ")");

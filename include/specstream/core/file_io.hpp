@@ -64,6 +64,8 @@ void truncate_fd(int fd, uint64_t size, const std::string& path);
 void fsync_dir(const std::string& dir);
 void rename_file(const std::string& from, const std::string& to);
 uint64_t file_size(const std::string& path);
+// The whole content of a (small) file: job files, checkpoints, manifests.
+std::string read_file(const std::string& path);
 // Creates `dir` and its parents if needed; throws IoError if it cannot.
 void make_dirs(const std::string& dir);
 
