@@ -230,3 +230,34 @@ TEST(NormalsCli, UsageErrors) {
   ASSERT_EQ(pts.size(), 4u);
   for (const Point& q : pts) EXPECT_NEAR(q.n[2], 1.0, 1e-6);  // a plane, highest point +z
 }
+
+// --keep-orientation with --in-core: every estimate takes the side of the input's own normal
+// (here outward on one half of a sphere and inward on the other), as the out-of-core path does.
+TEST(NormalsCli, InCoreKeepsTheInputOrientation) {
+  const auto dir = e2e::temp_dir("normals-keep");
+  const std::string in = (dir / "in.xyz").string(), out = (dir / "out.ply").string();
+  {
+    std::ofstream f(in);
+    std::mt19937_64 rng(5);
+    std::normal_distribution<double> g;
+    for (int i = 0; i < 4000; ++i) {
+      double v[3] = {g(rng), g(rng), g(rng)};
+      const double r = std::sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]);
+      const double side = v[0] < 0 ? -1.0 : 1.0;  // inward where x < 0
+      f << v[0] / r << ' ' << v[1] / r << ' ' << v[2] / r << ' ' << side * v[0] / r << ' '
+        << side * v[1] / r << ' ' << side * v[2] / r << '\n';
+    }
+  }
+  for (const char* mode : {" --in-core", ""}) {
+    auto r = e2e::run("normals " + in + " " + out + " --keep-orientation" + mode);
+    ASSERT_EQ(r.exit_code, 0) << mode << r.output;
+    const auto pts = e2e::read_all(out);
+    ASSERT_EQ(pts.size(), 4000u);
+    size_t wrong = 0;
+    for (const Point& q : pts) {
+      const double radial = q.p[0] * q.n[0] + q.p[1] * q.n[1] + q.p[2] * q.n[2];
+      if ((q.p[0] < 0) != (radial < 0)) ++wrong;
+    }
+    EXPECT_EQ(wrong, 0u) << mode;
+  }
+}

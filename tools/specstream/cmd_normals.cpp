@@ -7,6 +7,7 @@
 // orientation is propagated over the kNN graph.
 #include <unistd.h>
 
+#include <array>
 #include <chrono>
 #include <cstdio>
 #include <filesystem>
@@ -88,8 +89,27 @@ void run_in_core(const NormalsOptions& o) {
   if (pts.empty()) throw Error(o.input + ": no valid points");
   const double t_read = std::chrono::duration<double>(Clock::now() - t_start).count();
 
+  // --keep-orientation: estimate unoriented, then turn each normal towards the input's own
+  // (the same rule as the out-of-core path's orient_like_input).
+  std::vector<std::array<float, 3>> hint;
+  if (o.keep) {
+    if (!(attributes & kAttrNormal))
+      throw UsageError(o.input + ": --keep-orientation needs input normals");
+    hint.resize(pts.size());
+    for (size_t i = 0; i < pts.size(); ++i) hint[i] = {pts[i].n[0], pts[i].n[1], pts[i].n[2]};
+    params.orient = false;
+    params.views.clear();
+    params.viewpoint.reset();
+  }
   normals::NormalStats stats;
   normals::estimate_normals(pts, params, stats);
+  if (o.keep) {
+    for (size_t i = 0; i < pts.size(); ++i) {
+      const float d = pts[i].n[0] * hint[i][0] + pts[i].n[1] * hint[i][1] + pts[i].n[2] * hint[i][2];
+      if (d < 0)
+        for (float& c : pts[i].n) c = -c;
+    }
+  }
 
   auto t0 = Clock::now();
   write_points(o.output, pts, attributes | kAttrNormal, o.ascii, comments);
