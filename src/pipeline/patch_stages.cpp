@@ -144,11 +144,7 @@ void build_blend_weights(std::span<const Point> interior, const PreparedPatch& p
 void filtered_surface(const PreparedPatch& patch, const spectral::Spectrum& spectrum,
                       const sda::HeightGrid& weight, const spectral::FilterChain& chain,
                       blend::PatchSurface& out, double* parseval) {
-  thread_local spectral::Spectrum filtered;
-  filtered = spectrum;
-  chain.apply(filtered, spectrum.du, spectrum.dv, patch.spacing);
-  if (parseval) *parseval = spectral::parseval_error(spectrum, filtered);
-  spectral::FftEngine::instance().inverse(filtered, out.height);
+  chain.reconstruct(spectrum, patch.frame, patch.spacing, out.height, parseval);
   out.frame = patch.frame;
   out.interior = patch.interior;
   out.extended = patch.extended;

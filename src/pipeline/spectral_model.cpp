@@ -152,20 +152,26 @@ std::vector<Point> SpectralModel::filter(std::span<const Point> points,
 
   // Spectral filtering and the inverse transform run as one stage per patch here; their
   // times are split by timing the filter alone in a first pass over the patches.
+  // With regions the change is measured on the grids (not by Parseval), so it comes out of
+  // the reconstruction and the two stages are timed as one.
+  const bool regional = chain.has_regions();
   auto t0 = Clock::now();
-  for_each_patch(np, [&](uint32_t id) {
-    const PreparedPatch& p = patches_[id];
-    filtered[id] = p.spectrum;
-    chain.apply(filtered[id], p.spectrum.du, p.spectrum.dv, p.spacing);
-    patch_error[id] = spectral::parseval_error(p.spectrum, filtered[id]);
-    spectral::Spectrum().c.swap(filtered[id].c);
-  });
+  if (!regional) {
+    for_each_patch(np, [&](uint32_t id) {
+      const PreparedPatch& p = patches_[id];
+      filtered[id] = p.spectrum;
+      chain.apply(filtered[id], p.spectrum.du, p.spectrum.dv, p.spacing);
+      patch_error[id] = spectral::parseval_error(p.spectrum, filtered[id]);
+      spectral::Spectrum().c.swap(filtered[id].c);
+    });
+  }
   stats.times.spectral = seconds_since(t0);
 
   t0 = Clock::now();
   for_each_patch(np, [&](uint32_t id) {
     const PreparedPatch& p = patches_[id];
-    filtered_surface(p, p.spectrum, p.weight, chain, surfaces[id]);
+    filtered_surface(p, p.spectrum, p.weight, chain, surfaces[id],
+                     regional ? &patch_error[id] : nullptr);
   });
   stats.times.inverse_dft = seconds_since(t0);
 

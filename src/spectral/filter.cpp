@@ -7,6 +7,7 @@
 #include <cstdio>
 #include <cstdlib>
 #include <limits>
+#include <optional>
 #include <numbers>
 
 namespace specstream::spectral {
@@ -120,6 +121,10 @@ const double kHalfGainSigmaTimesF = std::sqrt(std::log(2.0) / 2.0) / std::number
 
 }  // namespace
 
+namespace {
+FilterSpec parse_plain_filter(const std::string& text);
+}  // namespace
+
 double FilterSpec::gaussian_sigma(double spacing) const {
   if (cutoff_is_sigma) return cutoff.length(spacing);
   const double fc = cutoff.frequency(spacing);
@@ -127,7 +132,23 @@ double FilterSpec::gaussian_sigma(double spacing) const {
 }
 
 FilterSpec parse_filter(const std::string& text_in) {
-  const std::string text = trim(text_in);
+  std::string text = trim(text_in);
+  std::optional<Region> region;
+  if (const size_t at = text.find('@'); at != std::string::npos) {
+    region = parse_region(text.substr(at + 1));
+    text = trim(text.substr(0, at));
+  }
+  FilterSpec f = parse_plain_filter(text);
+  if (region) {
+    f.region = std::move(region);
+    f.text += "@" + f.region->text;
+  }
+  return f;
+}
+
+namespace {
+
+FilterSpec parse_plain_filter(const std::string& text) {
   FilterSpec f;
   const size_t colon = text.find(':');
   const std::string name = lower(trim(text.substr(0, colon)));
@@ -251,6 +272,8 @@ FilterSpec parse_filter(const std::string& text_in) {
   }
   return f;
 }
+
+}  // namespace
 
 std::vector<FilterSpec> parse_filter_chain(const std::string& text) {
   std::vector<FilterSpec> out;
@@ -402,14 +425,75 @@ double FilterChain::transfer(double freq, double spacing) const {
   return g;
 }
 
+bool FilterChain::has_regions() const {
+  for (const auto& f : specs_)
+    if (f.region && f.kind != FilterKind::kIdentity) return true;
+  return false;
+}
+
 void FilterChain::apply(Spectrum& s, double du, double dv, double spacing) const {
   if (s.c.size() != s.coeff_count()) throw Error("filter: spectrum size does not match");
+  for (const auto& f : specs_)
+    if (!f.region) apply_one(f, s, du, dv, spacing);
+}
+
+void FilterChain::reconstruct(const Spectrum& spectrum, const sda::PatchFrame& frame,
+                              double spacing, sda::HeightGrid& out, double* change) const {
+  thread_local Spectrum filtered, local;
+  thread_local sda::HeightGrid edited, original;
+  thread_local std::vector<float> weight;
+  FftEngine& fft = FftEngine::instance();
+  filtered = spectrum;
+  apply(filtered, spectrum.du, spectrum.dv, spacing);
+  fft.inverse(filtered, out);
+  bool edited_any = false;
+  if (has_regions()) {
+    // Node weights come from the globally filtered surface's world positions; each region's
+    // change is taken against that global result, so overlapping regions add. A region that
+    // reaches no node of the patch costs nothing more.
+    thread_local std::vector<float> base;
+    base = out.h;
+    for (const auto& f : specs_) {
+      if (!f.region || f.kind == FilterKind::kIdentity) continue;
+      weight.assign(out.size(), 0.0f);
+      bool any = false;
+      for (int j = 0; j < out.nv; ++j)
+        for (int i = 0; i < out.nu; ++i) {
+          const size_t n = size_t(j) * out.nu + i;
+          const Eigen::Vector3d x = frame.to_world(out.node_u(i), out.node_v(j), base[n]);
+          weight[n] = float(f.region->weight(x, spacing));
+          any = any || weight[n] > 0;
+        }
+      if (!any) continue;
+      local = filtered;
+      apply_one(f, local, spectrum.du, spectrum.dv, spacing);
+      fft.inverse(local, edited);
+      for (size_t n = 0; n < out.h.size(); ++n) out.h[n] += weight[n] * (edited.h[n] - base[n]);
+      edited_any = true;
+    }
+  }
+  if (!change) return;
+  if (!edited_any) {
+    *change = parseval_error(spectrum, filtered);
+    return;
+  }
+  fft.inverse(spectrum, original);
+  double e = 0;
+  for (size_t n = 0; n < out.h.size(); ++n) {
+    const double d = double(out.h[n]) - original.h[n];
+    e += d * d;
+  }
+  *change = std::sqrt(e);
+}
+
+void FilterChain::apply_one(const FilterSpec& f, Spectrum& s, double du, double dv,
+                            double spacing) {
+  if (f.kind == FilterKind::kIdentity) return;
   const int hu = s.half_nu();
-  for (const auto& f : specs_) {
-    if (f.kind == FilterKind::kIdentity) continue;
+  {
     if (f.kind == FilterKind::kWiener) {
       apply_wiener(f, s, du, dv, spacing);
-      continue;
+      return;
     }
     if (f.kind == FilterKind::kGaussian) {
       // Separable: exp(-c (fk^2 + fl^2)) = exp(-c fk^2) exp(-c fl^2); nu + nv exps, not nu * nv.
@@ -427,7 +511,7 @@ void FilterChain::apply(Spectrum& s, double du, double dv, double spacing) const
         std::complex<float>* row = s.c.data() + size_t(l) * hu;
         for (int k = 0; k < hu; ++k) row[k] *= gl * gk[k];
       }
-      continue;
+      return;
     }
     for (int l = 0; l < s.nv; ++l) {
       const double fl = s.signed_l(l) / (s.nv * dv);

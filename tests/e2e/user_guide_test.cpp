@@ -54,8 +54,33 @@ TEST(UserGuide, EveryExampleRunsAsWritten) {
   }
   // The pictures and files the guide refers to were made.
   for (const char* f : {"before-after.png", "patches.png", "spectrum.png", "smooth-run.ply",
-                        "run.job/job.json", "noisy.job/patches.rec", "adaptive.ply"})
+                        "run.job/job.json", "noisy.job/patches.rec", "adaptive.ply",
+                        "local-editing.png", "edits.ply"})
     EXPECT_TRUE(fs::exists(dir / f)) << f;
   std::printf("%d examples of docs/user-guide.md ran\n", ran);
+  fs::remove_all(dir);
+}
+
+// Off a terminal, progress is whole lines (no carriage returns, no bar); with --quiet a
+// successful run prints nothing at all.
+TEST(Progress, LineBasedOffATerminalAndSilentWithQuiet) {
+  const fs::path dir = e2e::temp_dir("progress");
+  const std::string in = (dir / "in.ply").string();
+  ASSERT_EQ(e2e::run("-q generate --shape torus --points 60000 --noise 0.001 --seed 3 --out " + in)
+                .exit_code,
+            0);
+  auto loud = e2e::run("run " + in + " " + (dir / "a.ply").string() + " --job " +
+                       (dir / "a.job").string());
+  ASSERT_EQ(loud.exit_code, 0) << loud.output;
+  EXPECT_EQ(loud.output.find('\r'), std::string::npos) << "a terminal bar in a pipe";
+  EXPECT_EQ(loud.output.find("\033["), std::string::npos);
+  ASSERT_FALSE(loud.output.empty());
+  EXPECT_EQ(loud.output.back(), '\n');
+  for (const char* phase : {"import: done (", "layout: done (", "records: done (", "filter: done ("})
+    EXPECT_NE(loud.output.find(phase), std::string::npos) << phase << "\n" << loud.output;
+  auto quiet = e2e::run("-q run " + in + " " + (dir / "b.ply").string() + " --job " +
+                        (dir / "b.job").string());
+  EXPECT_EQ(quiet.exit_code, 0);
+  EXPECT_EQ(quiet.output, "") << "--quiet printed something";
   fs::remove_all(dir);
 }

@@ -1,1 +1,2 @@
 specstream_add_test(test_spectral SOURCES spectral_test.cpp LINK specstream_spectral)
+specstream_add_test(test_region SOURCES region_test.cpp LINK specstream_spectral)

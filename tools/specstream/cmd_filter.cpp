@@ -15,7 +15,7 @@ namespace specstream::cli {
 namespace {
 
 struct FilterOptions {
-  std::string input, output, report, memory;
+  std::string input, output, report, memory, roi;
   std::vector<std::string> filters;
   bool ascii = false, strict = false;
   pipeline::EngineParams engine;
@@ -29,7 +29,7 @@ std::string filter_text(const std::vector<spectral::FilterSpec>& specs) {
 
 // A laid-out job: the out-of-core engine, streaming, in bounded memory.
 void run_job_filter(const FilterOptions& o) {
-  const auto specs = parse_filters(o.filters);
+  const auto specs = parse_filters(o.filters, o.roi);
   pipeline::EngineParams engine = o.engine;
   apply_memory_option(o.memory, engine);
   auto r = pipeline::filter_job(o.input, o.output, spectral::FilterChain(specs), engine, o.ascii);
@@ -82,7 +82,7 @@ void run_filter(const FilterOptions& o) {
   if (pipeline::is_job(o.input)) return run_job_filter(o);
   using Clock = std::chrono::steady_clock;
   const auto t_start = Clock::now();
-  const auto specs = parse_filters(o.filters);
+  const auto specs = parse_filters(o.filters, o.roi);
   const pipeline::SpectralParams& params = o.engine.spectral;
 
   auto t0 = Clock::now();
@@ -171,6 +171,10 @@ CommandRegistration reg("filter", 50, [](CLI::App& app) {
   sub->add_option("-f,--filter", o->filters,
                   "Filter, repeatable or ';'-separated (default: gaussian)\n" +
                       spectral::filter_syntax_help());
+  sub->add_option("--roi", o->roi,
+                  "Apply the filters only inside this region (local editing), fading in over "
+                  "its edge band; FILTER@REGION gives one filter its own region\n" +
+                      spectral::region_syntax_help());
   sub->add_option("--report", o->report, "Write a JSON run report here");
   sub->add_flag("--ascii", o->ascii, "Write ASCII PLY");
   sub->add_flag("--strict", o->strict, "Reject points with invalid coordinates or normals");
@@ -182,7 +186,10 @@ CommandRegistration reg("filter", 50, [](CLI::App& app) {
       "  specstream filter noisy.ply smooth.ply --filter gaussian\n"
       "  specstream filter scan.job smooth.ply --filter gaussian --memory 512MiB\n"
       "  specstream filter scan.ply out.ply --filter 'gaussian:wavelength=6s' --report r.json\n"
-      "  specstream filter blurred.ply restored.ply --filter 'wiener:blur=1.5s'");
+      "  specstream filter blurred.ply restored.ply --filter 'wiener:blur=1.5s'\n"
+      "  specstream filter scan.ply out.ply --filter gaussian:wavelength=8s --roi sphere:0,0,1,0.5\n"
+      "  specstream filter scan.ply out.ply --filter 'gaussian:wavelength=8s@sphere:0,0,1,0.5' \\\n"
+      "                                     --filter 'enhance:band=0.1/s-0.3/s,gain=2@box:1,1,0,2,2,1'");
   sub->callback([o] { run_filter(*o); });
 });
 

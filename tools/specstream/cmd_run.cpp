@@ -15,6 +15,7 @@ namespace {
 struct RunOptions {
   std::string input, output, job, memory, report;
   std::vector<std::string> filters;
+  std::string roi;
   bool ascii = false, resume = false, force = false;
   pipeline::EngineParams engine;
 };
@@ -72,8 +73,13 @@ void run(const RunOptions& o) {
   spec.job_dir = o.job.empty() ? o.output + ".job" : o.job;
   spec.params = o.engine;
   apply_memory_option(o.memory, spec.params);
+  const auto specs = parse_filters(o.filters, o.roi);
   spec.filters = o.filters.empty() ? std::vector<std::string>{"gaussian"} : o.filters;
-  spec.chain = spectral::FilterChain(parse_filters(o.filters));
+  if (!o.roi.empty()) {  // the job's parameters name the regions each filter got
+    spec.filters.clear();
+    for (const auto& s : specs) spec.filters.push_back(s.text);
+  }
+  spec.chain = spectral::FilterChain(specs);
   spec.ascii = o.ascii;
   spec.mode = o.force    ? pipeline::JobSpec::Mode::Force
               : o.resume ? pipeline::JobSpec::Mode::Resume
@@ -116,7 +122,11 @@ CommandRegistration reg("run", 70, [](CLI::App& app) {
   sub->add_option("output", o->output, "Output point file (.ply, .xyz, .las or .store)")
       ->required();
   sub->add_option("--job", o->job, "Job directory (default: OUTPUT.job)");
-  sub->add_option("-f,--filter", o->filters, "Filter, repeatable (default: gaussian)");
+  sub->add_option("-f,--filter", o->filters,
+                  "Filter, repeatable (default: gaussian); FILTER@REGION acts only inside REGION");
+  sub->add_option("--roi", o->roi,
+                  "Apply the filters only inside this region: sphere:X,Y,Z,R or "
+                  "box:X0,Y0,Z0,X1,Y1,Z1 (optional ,edge=W), fading in over its edge band");
   sub->add_flag("--ascii", o->ascii, "Write ASCII PLY");
   sub->add_flag("--resume", o->resume,
                 "Continue the job in the job directory (an error if there is none); running "
@@ -134,7 +144,8 @@ CommandRegistration reg("run", 70, [](CLI::App& app) {
       "Examples:\n"
       "  specstream run scan.ply smooth.ply --filter gaussian --memory 1GiB\n"
       "  specstream run huge.store out.ply --job huge.job --filter 'wiener:blur=1s'\n"
-      "  specstream run huge.store out.ply --job huge.job --resume");
+      "  specstream run huge.store out.ply --job huge.job --resume\n"
+      "  specstream run scan.ply out.ply --filter gaussian:wavelength=8s --roi sphere:0,0,1,0.5");
   sub->callback([o] { run(*o); });
 });
 

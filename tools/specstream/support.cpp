@@ -104,11 +104,20 @@ void add_layout_options(CLI::App* sub, pipeline::EngineParams& p, std::string& m
                   "Memory budget for caches and patches in flight, e.g. 512MiB (default 1GiB)");
 }
 
-std::vector<spectral::FilterSpec> parse_filters(const std::vector<std::string>& texts) {
+std::vector<spectral::FilterSpec> parse_filters(const std::vector<std::string>& texts,
+                                               const std::string& roi) {
   std::vector<spectral::FilterSpec> specs;
   for (const auto& f : texts)
     for (auto& s : spectral::parse_filter_chain(f)) specs.push_back(s);
   if (specs.empty()) specs.push_back(spectral::parse_filter("gaussian"));
+  if (!roi.empty()) {
+    const spectral::Region region = spectral::parse_region(roi);
+    for (auto& s : specs) {
+      if (s.region) continue;  // FILTER@REGION keeps its own region
+      s.region = region;
+      s.text += "@" + region.text;
+    }
+  }
   return specs;
 }
 

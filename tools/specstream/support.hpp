@@ -56,7 +56,10 @@ namespace specstream::cli {
 void add_layout_options(CLI::App* sub, pipeline::EngineParams& params, std::string& memory_text);
 // The --filter options as one chain (repeated options and ';' both chain); `gaussian` when
 // none is given.
-std::vector<spectral::FilterSpec> parse_filters(const std::vector<std::string>& texts);
+// The --filter options as one chain (default gaussian). A non-empty `roi` (--roi REGION) is
+// the region of every filter that has none of its own (FILTER@REGION).
+std::vector<spectral::FilterSpec> parse_filters(const std::vector<std::string>& texts,
+                                               const std::string& roi = "");
 // Parses the --memory text ("1GiB" default) into params.memory (UsageError on bad text).
 void apply_memory_option(const std::string& memory_text, pipeline::EngineParams& params);
 

@@ -16,10 +16,12 @@
 #pragma once
 
 #include "specstream/sda/sda.hpp"
+#include "specstream/spectral/region.hpp"
 
 #include <complex>
 #include <cstdint>
 #include <memory>
+#include <optional>
 #include <string>
 #include <vector>
 
@@ -130,6 +132,8 @@ double parseval_energy(const Spectrum& s);
 // Lengths (wavelength, sigma, blur, noise) are model units, or `Ns` = N x mean point spacing.
 // Frequencies (cutoff, low, high, band) are cycles per model unit, or `N/s` = N cycles per
 // spacing. Several filters chain with ';' or as repeated --filter options (multiplied).
+// FILTER@REGION (region.hpp) applies a filter only inside a sphere or box, fading in over the
+// region's edge band: "gaussian:wavelength=8s@sphere:0,0,0.5,0.3;enhance:gain=2@box:...".
 
 // A length or frequency parameter, either absolute (model units) or relative to the spacing.
 struct Quantity {
@@ -156,7 +160,9 @@ struct FilterSpec {
   bool noise_auto = true;
   Quantity noise;
   double max_gain = 3;
-  std::string text;  // canonical text, for reports and job parameters
+  // Local editing: when set, the filter acts only inside this region (see FilterChain).
+  std::optional<Region> region;
+  std::string text;  // canonical text (with "@region"), for reports and job parameters
 
   // Gaussian spatial sigma for a patch of this spacing (gaussian kind only).
   double gaussian_sigma(double spacing) const;
@@ -179,16 +185,27 @@ class FilterChain {
  public:
   FilterChain() = default;
   explicit FilterChain(std::vector<FilterSpec> specs);
-  // Multiplies the spectrum by the transfer functions in order. du, dv are the patch grid
-  // spacing (model units; usually s.du, s.dv), `spacing` the patch's mean point spacing (for
-  // "s" units). Deterministic; allocates nothing once warm (Wiener keeps per-thread scratch).
+  // Multiplies the spectrum by the transfer functions of the filters without a region, in
+  // order. du, dv are the patch grid spacing (model units; usually s.du, s.dv), `spacing` the
+  // patch's mean point spacing (for "s" units). Deterministic; allocates nothing once warm
+  // (Wiener keeps per-thread scratch).
   void apply(Spectrum& s, double du, double dv, double spacing) const;
+  // The filtered height grid of a patch whose frame is `frame`: inverse(apply(spectrum)), and
+  // then for each filter with a region, its own change (that filter applied on top of the
+  // global ones, minus the global result) added at every node with the region's weight at the
+  // node's world position. A patch no region reaches costs one inverse FFT, as without
+  // regions. `change` (optional) receives ||grid - unfiltered grid||_2 over the nodes: the
+  // Parseval estimate without regions, the measured difference with them.
+  void reconstruct(const Spectrum& spectrum, const sda::PatchFrame& frame, double spacing,
+                   sda::HeightGrid& out, double* change = nullptr) const;
+  bool has_regions() const;
   // Gain of the non-adaptive filters at |f| (Wiener returns its blur-inverse cap; for plots).
   double transfer(double f, double spacing) const;
   const std::vector<FilterSpec>& specs() const { return specs_; }
   bool is_identity() const;
 
  private:
+  static void apply_one(const FilterSpec& f, Spectrum& s, double du, double dv, double spacing);
   std::vector<FilterSpec> specs_;
 };
 
