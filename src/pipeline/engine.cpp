@@ -7,10 +7,13 @@
 #include <tbb/enumerable_thread_specific.h>
 
 #include <algorithm>
+#include <cmath>
 #include <csignal>
 #include <cstdio>
 #include <filesystem>
+#include <limits>
 #include <nlohmann/json.hpp>
+#include <span>
 
 #include "engine_internal.hpp"
 #include "specstream/bsp/block_tree.hpp"
@@ -70,6 +73,38 @@ void remove_stale_temporaries(const std::string& dir) {
   for (auto& p : stale) fs::remove_all(p, ec);
 }
 
+// A leaf patch of a patch that lies near its block's border: its box and its neighbour margin
+// (neighbour_tolerance local spacings, as the in-block neighbour test uses). Cross-block
+// neighbours are found between these, not between whole-patch boxes: a merged patch can be a
+// long arc whose box spans empty space (a C around the hole of a torus), and a whole-box test
+// then pairs it with patches its points never come near. Every patch of the job keeps its
+// border leaves in memory until the blocks are linked, so they are compact: the box as float
+// offsets from the patch box's lo corner, rounded outwards (exact to ~1e-7 of the patch's
+// extent, whatever the magnitude of the coordinates), and the margin rounded up.
+struct BorderLeaf {
+  float lo[3], hi[3];
+  float margin;
+};
+
+float float_down(double x) {
+  float f = static_cast<float>(x);
+  return double(f) > x ? std::nextafter(f, -std::numeric_limits<float>::infinity()) : f;
+}
+float float_up(double x) {
+  float f = static_cast<float>(x);
+  return double(f) < x ? std::nextafter(f, std::numeric_limits<float>::infinity()) : f;
+}
+
+// A border leaf is kept when its box is within this many of its own margins of a split plane
+// that bounds its block. Two leaves of different blocks are then paired when, on every axis,
+// their gap is <= min(m_a + m_b, kBorderReach * min(m_a, m_b)): the in-block rule whenever the
+// two spacings differ by less than a factor kBorderReach - 1, and never a pair whose leaves
+// were not kept (the gap of a pair is at least each leaf's distance to the plane between them).
+constexpr double kBorderReach = 4.0;
+// Summary payload marker after (first block, block count): refuses summaries of the format
+// before border leaves, so that a resumed older job redoes its layout instead of misreading.
+constexpr uint32_t kSummaryFormat = 0x32555350;  // "PSU2"
+
 struct PatchSummary {
   uint64_t begin = 0;
   uint32_t count = 0;
@@ -77,12 +112,84 @@ struct PatchSummary {
   Box3 box;
   geom::NormalCone cone;
   std::vector<uint32_t> neighbours;
+  std::vector<BorderLeaf> border;  // in leaf order; empty when no leaf is near the border
 };
 
 bool boxes_touch(const Box3& a, const Box3& b, double tol) {
   for (int k = 0; k < 3; ++k)
     if (a.lo[k] > b.hi[k] + tol || b.lo[k] > a.hi[k] + tol) return false;
   return true;
+}
+
+Box3 leaf_box(const BorderLeaf& l, const Box3& patch_box) {
+  Box3 b;
+  for (int k = 0; k < 3; ++k) {
+    b.lo[k] = patch_box.lo[k] + double(l.lo[k]);
+    b.hi[k] = patch_box.lo[k] + double(l.hi[k]);
+  }
+  return b;
+}
+
+// Whether some border leaf of patch a and some of patch b pass the cross-block rule.
+bool borders_touch(const PatchSummary& a, const PatchSummary& b) {
+  for (const BorderLeaf& x : a.border) {
+    const Box3 bx = leaf_box(x, a.box);
+    for (const BorderLeaf& y : b.border) {
+      const double mx = x.margin, my = y.margin;
+      const double tol = std::min(mx + my, kBorderReach * std::min(mx, my));
+      if (boxes_touch(bx, leaf_box(y, b.box), tol)) return true;
+    }
+  }
+  return false;
+}
+
+// The split planes of the top tree that bound block b's cell: its points lie on one side of
+// each (up to the store's position rounding).
+struct CellPlane {
+  int axis = 0;
+  double split = 0;
+  bool below = false;  // the block lies at coordinates <= split
+};
+std::vector<CellPlane> cell_planes(const bsp::BlockTree& tree, uint32_t b) {
+  std::vector<CellPlane> planes;
+  int32_t child = int32_t(tree.blocks[b]);
+  for (int32_t up = tree.nodes[size_t(child)].parent; up >= 0;
+       child = up, up = tree.nodes[size_t(up)].parent) {
+    const bsp::BlockNode& n = tree.nodes[size_t(up)];
+    planes.push_back({n.axis, n.split, n.left == child});
+  }
+  return planes;
+}
+
+// The leaves of `leaf_ids` within kBorderReach margins of a plane bounding the block, relative
+// to `patch_box` (the box of the patch they make up).
+std::vector<BorderLeaf> border_leaves(std::span<const uint32_t> leaf_ids,
+                                      std::span<const layout::LeafPatch> leaves,
+                                      std::span<const CellPlane> planes, const Box3& block_box,
+                                      const Box3& patch_box, double tolerance) {
+  std::vector<BorderLeaf> out;
+  for (uint32_t l : leaf_ids) {
+    const layout::LeafPatch& leaf = leaves[l];
+    const double m = tolerance * leaf.spacing;
+    for (const CellPlane& pl : planes) {
+      const int a = pl.axis;
+      // Slack for the rounding of positions between the stores (docs/store-format.md 3.3).
+      const double slack =
+          1e-6 * (std::fabs(pl.split) + (block_box.hi[a] - block_box.lo[a]));
+      const double d = pl.below ? pl.split - leaf.box.hi[a] : leaf.box.lo[a] - pl.split;
+      if (d <= kBorderReach * m + slack) {
+        BorderLeaf bl;
+        for (int k = 0; k < 3; ++k) {
+          bl.lo[k] = float_down(leaf.box.lo[k] - patch_box.lo[k]);
+          bl.hi[k] = float_up(leaf.box.hi[k] - patch_box.lo[k]);
+        }
+        bl.margin = float_up(m);
+        out.push_back(bl);
+        break;
+      }
+    }
+  }
+  return out;
 }
 
 PreparedPatch prepared_from(const layout::PatchRecord& r) {
@@ -340,6 +447,7 @@ std::string encode_summaries(const LayoutState& s, uint32_t first, uint32_t n) {
   BlobWriter w(kTagSummary);
   w.u32(first);
   w.u32(n);
+  w.u32(kSummaryFormat);
   const uint32_t p0 = s.block_first_patch[first];
   const uint32_t p1 = first + n < s.block_first_patch.size()
                           ? s.block_first_patch[first + n]
@@ -358,6 +466,7 @@ std::string encode_summaries(const LayoutState& s, uint32_t first, uint32_t n) {
     w.f64(p.cone.axis.z());
     w.f64(p.cone.half_angle);
     w.vec(p.neighbours);
+    w.vec(p.border);
   }
   return w.finish();
 }
@@ -367,7 +476,10 @@ uint32_t decode_summaries(const std::string& blob, const std::string& what, uint
                           LayoutState& s) {
   BlobReader r(blob, kTagSummary, what);
   if (r.u32() != first) throw FormatError(what + ": summary of other blocks");
-  const uint32_t n = r.u32(), p0 = r.u32(), np = r.u32();
+  const uint32_t n = r.u32();
+  if (r.u32() != kSummaryFormat)
+    throw FormatError(what + ": patch summary of an older format (no border leaves)");
+  const uint32_t p0 = r.u32(), np = r.u32();
   if (p0 != s.patches.size()) throw FormatError(what + ": patch ids do not follow on");
   for (uint32_t b = 0; b < n; ++b) s.block_first_patch.push_back(r.u32());
   for (uint32_t i = 0; i < np; ++i) {
@@ -380,6 +492,7 @@ uint32_t decode_summaries(const std::string& blob, const std::string& what, uint
     p.cone.axis = Eigen::Vector3d(x, y, z);
     p.cone.half_angle = r.f64();
     p.neighbours = r.vec<uint32_t>();
+    p.border = r.vec<BorderLeaf>();
     s.patches.push_back(std::move(p));
   }
   r.expect_end();
@@ -532,6 +645,7 @@ LayoutState phase_layout(Ctx& c, const bsp::BlockTree& tree, LayoutReport& repor
           ++m->spacing_n;
         }
         m->ordered.reserve(block.size());
+        const std::vector<CellPlane> planes = cell_planes(tree, b);
         uint64_t local = 0;
         for (const layout::Patch& p : lay.patches) {
           for (uint32_t i : p.points) m->ordered.push_back(block[i]);
@@ -542,6 +656,8 @@ LayoutState phase_layout(Ctx& c, const bsp::BlockTree& tree, LayoutReport& repor
           s.box = p.box;
           s.cone = p.cone;
           s.neighbours = p.neighbours;
+          s.border = border_leaves(p.leaves, lay.leaves, planes, node.box, p.box,
+                                   c.params.spectral.layout.neighbour_tolerance);
           local += p.points.size();
           m->patches.push_back(std::move(s));
         }
@@ -574,8 +690,9 @@ LayoutState phase_layout(Ctx& c, const bsp::BlockTree& tree, LayoutReport& repor
   progress.finish();
   st.block_first_patch.push_back(static_cast<uint32_t>(st.patches.size()));
   if (c.journal) {
-    // What the later phases need of the layout besides the summaries: the mean spacing that
-    // decides the cross-block neighbour tolerance.
+    // The mean leaf spacing of the layout, beside the summaries. (It once decided the
+    // cross-block neighbour tolerance; the border leaves carry their own margins now, and it
+    // stays in the done blob as a record of the layout.)
     BlobWriter w(kTagLayoutDone);
     w.f64(st.spacing_sum);
     w.u64(st.spacing_n);
@@ -585,24 +702,35 @@ LayoutState phase_layout(Ctx& c, const bsp::BlockTree& tree, LayoutReport& repor
   return st;
 }
 
-// Neighbours across block borders: patches of adjacent blocks whose boxes, grown by two point
-// spacings, touch. Cheap, so it is recomputed rather than journaled.
+// Neighbours across block borders: patches of adjacent blocks with a pair of border leaves
+// that pass the cross-block rule (see kBorderReach), the leaf-level test the in-block layout
+// makes. Whole-patch boxes only prune. Cheap, so it is recomputed rather than journaled; the
+// border leaves are dropped afterwards.
 uint64_t link_blocks(const bsp::BlockTree& tree, LayoutState& st) {
-  const double spacing = st.spacing_n ? st.spacing_sum / st.spacing_n : 0.0;
-  const double tol = 2.0 * spacing;
-  uint64_t pairs = 0;
   auto& patches = st.patches;
+  std::vector<double> reach(patches.size(), 0.0);  // largest border margin of each patch
+  double widest = 0;
+  for (size_t i = 0; i < patches.size(); ++i) {
+    for (const BorderLeaf& l : patches[i].border) reach[i] = std::max<double>(reach[i], l.margin);
+    widest = std::max(widest, reach[i]);
+  }
+  uint64_t pairs = 0;
   const auto& first = st.block_first_patch;
-  for (auto [a, b] : tree.adjacent_blocks(tol)) {
-    for (uint32_t i = first[a]; i < first[a + 1]; ++i)
+  for (auto [a, b] : tree.adjacent_blocks(2.0 * widest)) {
+    for (uint32_t i = first[a]; i < first[a + 1]; ++i) {
+      if (patches[i].border.empty()) continue;
       for (uint32_t j = first[b]; j < first[b + 1]; ++j)
-        if (boxes_touch(patches[i].box, patches[j].box, tol)) {
+        if (!patches[j].border.empty() &&
+            boxes_touch(patches[i].box, patches[j].box, reach[i] + reach[j]) &&
+            borders_touch(patches[i], patches[j])) {
           patches[i].neighbours.push_back(j);
           patches[j].neighbours.push_back(i);
           ++pairs;
         }
+    }
   }
   for (auto& p : patches) {
+    std::vector<BorderLeaf>().swap(p.border);
     std::sort(p.neighbours.begin(), p.neighbours.end());
     p.neighbours.erase(std::unique(p.neighbours.begin(), p.neighbours.end()), p.neighbours.end());
   }
