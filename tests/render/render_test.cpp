@@ -356,3 +356,31 @@ TEST_F(RenderCli, SpectrumOfAPatchAndAverage) {
   auto bad = e2e::run("spectrum " + dir_ + "/t.ply " + dir_ + "/s.png --patch 999999");
   EXPECT_EQ(bad.exit_code, 2) << bad.output;
 }
+
+// A laid-out job's patch records give the same kind of spectra, read one record at a time: the
+// whole-model average agrees with the in-memory layout's (the layouts differ a little, so the
+// energy frequencies agree within a tolerance, not exactly).
+TEST_F(RenderCli, SpectrumOfAJob) {
+  auto run = e2e::run("-q run " + dir_ + "/t.ply " + dir_ + "/t-out.ply --job " + dir_ + "/t.job");
+  ASSERT_EQ(run.exit_code, 0) << run.output;
+  auto frequency = [](const std::string& out, const std::string& level) {
+    const auto at = out.find("# " + level + " of the energy below ");
+    return at == std::string::npos ? -1.0 : std::atof(out.c_str() + at + level.size() + 22);
+  };
+  auto job = e2e::run("spectrum " + dir_ + "/t.job " + dir_ + "/j.png --average");
+  ASSERT_EQ(job.exit_code, 0) << job.output;
+  auto file = e2e::run("spectrum " + dir_ + "/t.ply " + dir_ + "/f.png --average");
+  ASSERT_EQ(file.exit_code, 0) << file.output;
+  for (const char* level : {"50%", "90%", "98%"}) {
+    const double fj = frequency(job.output, level), ff = frequency(file.output, level);
+    EXPECT_GT(fj, 0) << job.output;
+    EXPECT_NEAR(fj, ff, 0.15 * ff) << level << "\n" << job.output << "\n" << file.output;
+  }
+  auto patch = e2e::run("spectrum " + dir_ + "/t.job " + dir_ + "/p.png --patch 0");
+  ASSERT_EQ(patch.exit_code, 0) << patch.output;
+  const auto last_nl = patch.output.rfind("\nspectrum:");
+  EXPECT_NEAR(std::atof(patch.output.c_str() + patch.output.rfind('\t', last_nl) + 1), 1.0, 1e-4);
+  EXPECT_GT(sr::read_png(dir_ + "/p.png").width, 0);
+  auto bad = e2e::run("spectrum " + dir_ + "/t.job " + dir_ + "/p.png --patch 100000");
+  EXPECT_EQ(bad.exit_code, 2) << bad.output;
+}

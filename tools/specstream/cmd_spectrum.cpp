@@ -5,10 +5,15 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdio>
+#include <filesystem>
+#include <functional>
+#include <memory>
 #include <optional>
 
 #include "command.hpp"
 #include "specstream/core/error.hpp"
+#include "specstream/layout/patch_records.hpp"
+#include "specstream/pipeline/engine.hpp"
 #include "specstream/pipeline/spectral_model.hpp"
 #include "specstream/render/render.hpp"
 #include "specstream/spectral/spectral.hpp"
@@ -63,10 +68,35 @@ double full_power(const spectral::Spectrum& s, int k, int l) {
   return std::norm(s.at(k, l));
 }
 
-void run_spectrum(const SpectrumOptions& o) {
-  ThreadLimit threads;
-  if (!o.patch && !o.average) throw UsageError("spectrum: give --patch ID or --average");
-  if (o.patch && o.average) throw UsageError("spectrum: --patch and --average exclude each other");
+// Where the patches come from: a layout built here in memory from a point file or store, or
+// the patch records of a laid-out job directory (`layout`, `run`), read one at a time so that
+// even the whole-model average holds one patch in memory.
+struct PatchSource {
+  uint32_t count = 0;
+  // Fills the patch's spectrum, mean point spacing and interior point count.
+  std::function<void(uint32_t, spectral::Spectrum&, double&, uint64_t&)> get;
+  std::shared_ptr<void> keep;  // what `get` reads from
+};
+
+PatchSource open_patches(const SpectrumOptions& o) {
+  PatchSource src;
+  if (pipeline::is_job(o.input)) {
+    const std::string rec = (std::filesystem::path(o.input) / "patches.rec").string();
+    if (!std::filesystem::exists(rec))
+      throw Error(o.input + ": the job has no patch records yet (run `specstream layout` or "
+                            "`specstream run` to the end of its records phase)");
+    auto reader = std::make_shared<layout::PatchRecordReader>(rec);
+    src.count = reader->count();
+    src.keep = reader;
+    src.get = [reader](uint32_t id, spectral::Spectrum& s, double& spacing, uint64_t& points) {
+      thread_local layout::PatchRecord r;
+      reader->read(id, r);
+      spectral::FftEngine::instance().forward(r.grid, s, pipeline::SpectralParams{}.boundary);
+      spacing = r.spacing;
+      points = r.interior_count();
+    };
+    return src;
+  }
   LoadedCloud cloud = load_points(o.input, o.strict);
   if (!(cloud.attributes & kAttrNormal))
     throw Error(o.input + ": the points have no normals; the patch layout needs them");
@@ -74,16 +104,34 @@ void run_spectrum(const SpectrumOptions& o) {
   pipeline::SpectralParams params;
   params.layout.max_patch_points = o.max_patch_points;
   params.layout.max_aperture = o.max_aperture_deg * M_PI / 180;
-  const auto model = pipeline::SpectralModel::build(cloud.points, params);
-  const auto& patches = model.patches();
+  auto model = std::make_shared<pipeline::SpectralModel>(
+      pipeline::SpectralModel::build(cloud.points, params));
+  src.count = uint32_t(model->patches().size());
+  src.keep = model;
+  src.get = [model](uint32_t id, spectral::Spectrum& s, double& spacing, uint64_t& points) {
+    s = model->patches()[id].spectrum;
+    spacing = model->patches()[id].spacing;
+    points = model->layout().patches[id].points.size();
+  };
+  return src;
+}
+
+void run_spectrum(const SpectrumOptions& o) {
+  ThreadLimit threads;
+  if (!o.patch && !o.average) throw UsageError("spectrum: give --patch ID or --average");
+  if (o.patch && o.average) throw UsageError("spectrum: --patch and --average exclude each other");
+  const PatchSource patches = open_patches(o);
+  if (patches.count == 0) throw Error(o.input + ": no patches");
 
   if (o.patch) {
-    if (*o.patch >= patches.size())
+    if (*o.patch >= patches.count)
       throw UsageError("--patch " + std::to_string(*o.patch) + ": the model has " +
-                       std::to_string(patches.size()) + " patches (ids 0.." +
-                       std::to_string(patches.size() - 1) + ")");
-    const pipeline::PreparedPatch& pp = patches[*o.patch];
-    const spectral::Spectrum& s = pp.spectrum;
+                       std::to_string(patches.count) + " patches (ids 0.." +
+                       std::to_string(patches.count - 1) + ")");
+    spectral::Spectrum s;
+    double spacing = 0;
+    uint64_t points = 0;
+    patches.get(*o.patch, s, spacing, points);
     const auto bins = spectral::radial_power_spectrum(s);
     std::vector<double> f_lo, f_hi, cum;
     for (const auto& b : bins) f_lo.push_back(b.f_lo), f_hi.push_back(b.f_hi), cum.push_back(b.cumulative);
@@ -114,18 +162,18 @@ void run_spectrum(const SpectrumOptions& o) {
     for (double q : kLevels) plot.circles.push_back({frequency_at(f_lo, f_hi, cum, q), level_label(q)});
     char title[128];
     std::snprintf(title, sizeof title, "PATCH %u  GRID %dX%d  %u POINTS  LOG POWER", *o.patch,
-                  s.grid_nu, s.grid_nv, uint32_t(model.layout().patches[*o.patch].points.size()));
+                  s.grid_nu, s.grid_nv, uint32_t(points));
     plot.title = title;
     render::write_png(o.output, render::draw_spectrum(plot, o.size));
 
     std::printf("# patch %u: grid %d x %d (transform %d x %d, %s), du %.6g dv %.6g, spacing "
                 "%.6g\n",
                 *o.patch, s.grid_nu, s.grid_nv, s.nu, s.nv, spectral::boundary_name(s.boundary),
-                s.du, s.dv, pp.spacing);
+                s.du, s.dv, spacing);
     for (double q : kLevels)
       std::printf("# %s of the energy below %.6g cycles/unit (%.4g cycles/spacing)\n",
                   level_label(q).c_str(), frequency_at(f_lo, f_hi, cum, q),
-                  frequency_at(f_lo, f_hi, cum, q) * pp.spacing);
+                  frequency_at(f_lo, f_hi, cum, q) * spacing);
     std::printf("f_lo\tf_hi\tmean_power\tcumulative\n");
     for (const auto& b : bins)
       std::printf("%.6g\t%.6g\t%.6g\t%.6f\n", b.f_lo, b.f_hi, b.mean_power, b.cumulative);
@@ -140,14 +188,18 @@ void run_spectrum(const SpectrumOptions& o) {
   constexpr double kMaxF = 0.8;  // cycles per spacing; Nyquist is ~0.5 at kappa = 1
   std::vector<double> energy(kBins, 0.0), power(kBins, 0.0), weight(kBins, 0.0);
   uint32_t used = 0;
-  for (const auto& pp : patches) {
-    const auto bins = spectral::radial_power_spectrum(pp.spectrum);
+  spectral::Spectrum s;
+  for (uint32_t id = 0; id < patches.count; ++id) {
+    double spacing = 0;
+    uint64_t points = 0;
+    patches.get(id, s, spacing, points);
+    const auto bins = spectral::radial_power_spectrum(s);
     double total = 0;
     for (const auto& b : bins) total += b.mean_power * double(b.count);
-    if (!(total > 0) || !(pp.spacing > 0)) continue;
+    if (!(total > 0) || !(spacing > 0)) continue;
     ++used;
     for (const auto& b : bins) {
-      const double fc = 0.5 * (b.f_lo + b.f_hi) * pp.spacing;
+      const double fc = 0.5 * (b.f_lo + b.f_hi) * spacing;
       const int k = int(fc / kMaxF * kBins);
       if (k < 0 || k >= kBins) continue;
       energy[k] += b.mean_power * double(b.count) / total;
@@ -175,8 +227,8 @@ void run_spectrum(const SpectrumOptions& o) {
   std::snprintf(title, sizeof title, "MEAN RADIAL POWER OVER %u PATCHES (NORMALISED)", used);
   render::write_png(o.output, render::draw_log_curve(x, y, marks, title, "CYCLES PER SPACING",
                                                      o.size * 4 / 3, o.size));
-  std::printf("# average over %u of %zu patches; frequencies in cycles per point spacing\n", used,
-              patches.size());
+  std::printf("# average over %u of %u patches; frequencies in cycles per point spacing\n", used,
+              patches.count);
   for (const auto& [f, label] : marks)
     std::printf("# %s of the energy below %.4g cycles/spacing\n", label.c_str(), f);
   std::printf("f_lo\tf_hi\tmean_power\tcumulative\n");
@@ -189,7 +241,9 @@ void run_spectrum(const SpectrumOptions& o) {
 CommandRegistration reg("spectrum", 110, [](CLI::App& app) {
   auto o = std::make_shared<SpectrumOptions>();
   auto* sub = app.add_subcommand("spectrum", "Picture and table of a patch's power spectrum");
-  sub->add_option("input", o->input, "Point file with normals, or store")->required();
+  sub->add_option("input", o->input,
+                  "Point file with normals, store, or laid-out job directory (its patch records)")
+      ->required();
   sub->add_option("output", o->output, "Output picture (.png)")->required();
   sub->add_option("--patch", o->patch, "Patch id (0 .. patches-1)");
   sub->add_flag("--average", o->average, "Radial power averaged over all patches (1-D plot)");
@@ -209,7 +263,8 @@ CommandRegistration reg("spectrum", 110, [](CLI::App& app) {
       "Prints the radial table (f_lo, f_hi, mean power, cumulative energy fraction) on stdout.\n"
       "Examples:\n"
       "  specstream spectrum scan.ply patch0.png --patch 0\n"
-      "  specstream spectrum scan.ply mean.png --average > radial.tsv");
+      "  specstream spectrum scan.ply mean.png --average > radial.tsv\n"
+      "  specstream spectrum scan.job mean.png --average    # a job made by layout or run");
   sub->callback([o] { run_spectrum(*o); });
 });
 
