@@ -1,5 +1,6 @@
-// Every example in docs/user-guide.md runs as written, in order, in one directory: the guide is
-// the front door, so a command, option or file name it shows must exist and work.
+// Every example in docs/user-guide.md and docs/tutorial.md runs as written, in order, in one
+// directory: the guides are the front door, so a command, option or file name they show must
+// exist and work.
 #include <gtest/gtest.h>
 
 #include <fstream>
@@ -28,30 +29,48 @@ std::vector<std::string> guide_commands(const fs::path& guide) {
   return out;
 }
 
-}  // namespace
-
-TEST(UserGuide, EveryExampleRunsAsWritten) {
-  const fs::path guide = fs::path(SPECSTREAM_SOURCE_DIR) / "docs" / "user-guide.md";
-  const auto commands = guide_commands(guide);
-  ASSERT_GE(commands.size(), 20u) << "no examples found in " << guide;
-  const fs::path dir = e2e::temp_dir("guide");
+// Runs the ```sh lines of `doc` in order in `dir` through the shell, as a reader would type
+// them: `specstream ...` lines with -q, and `tar ...` lines (unpacking test data) as they are.
+// Returns how many ran; stops at the first failure.
+int run_examples(const fs::path& doc, const fs::path& dir, size_t at_least) {
+  const auto commands = guide_commands(doc);
+  EXPECT_GE(commands.size(), at_least) << "no examples found in " << doc;
   int ran = 0;
   for (const std::string& c : commands) {
-    ASSERT_EQ(c.rfind("specstream ", 0), 0u) << "an example that is not a specstream command: " << c;
-    // Run through the shell from the guide's directory, as a reader would type it.
-    const std::string cmd = "cd '" + dir.string() + "' && " + std::string(SPECSTREAM_CLI) +
-                            " -q " + c.substr(std::string("specstream ").size()) + " 2>&1";
+    std::string line;
+    if (c.rfind("specstream ", 0) == 0)
+      line = std::string(SPECSTREAM_CLI) + " -q " + c.substr(std::string("specstream ").size());
+    else if (c.rfind("tar ", 0) == 0)
+      line = c;
+    else
+      ADD_FAILURE() << "an example that is not a specstream command: " << c;
+    if (line.empty()) return ran;
+    const std::string cmd = "cd '" + dir.string() + "' && " + line + " 2>&1";
     FILE* p = popen(cmd.c_str(), "r");
-    ASSERT_NE(p, nullptr);
+    if (!p) {
+      ADD_FAILURE() << "popen failed";
+      return ran;
+    }
     std::string output;
     char buf[4096];
     size_t n;
     while ((n = fread(buf, 1, sizeof buf, p)) > 0) output.append(buf, n);
     const int status = pclose(p);
-    ASSERT_TRUE(WIFEXITED(status) && WEXITSTATUS(status) == 0)
-        << "docs/user-guide.md example failed:\n  " << c << "\n" << output;
+    if (!(WIFEXITED(status) && WEXITSTATUS(status) == 0)) {
+      ADD_FAILURE() << doc.filename() << " example failed:\n  " << c << "\n" << output;
+      return ran;
+    }
     ++ran;
   }
+  return ran;
+}
+
+}  // namespace
+
+TEST(UserGuide, EveryExampleRunsAsWritten) {
+  const fs::path guide = fs::path(SPECSTREAM_SOURCE_DIR) / "docs" / "user-guide.md";
+  const fs::path dir = e2e::temp_dir("guide");
+  const int ran = run_examples(guide, dir, 20);
   // The pictures and files the guide refers to were made.
   for (const char* f : {"before-after.png", "patches.png", "spectrum.png", "smooth-run.ply",
                         "run.job/job.json", "noisy.job/patches.rec", "adaptive.ply",
@@ -59,6 +78,21 @@ TEST(UserGuide, EveryExampleRunsAsWritten) {
     EXPECT_TRUE(fs::exists(dir / f)) << f;
   std::printf("%d examples of docs/user-guide.md ran\n", ran);
   fs::remove_all(dir);
+}
+
+// The real-scan tutorial, on Debian's libcgal-demo data (skipped where it is not installed).
+TEST(Tutorial, EveryExampleRunsAsWritten) {
+  if (!fs::exists("/usr/share/doc/libcgal-dev/data.tar.gz"))
+    GTEST_SKIP() << "libcgal-demo is not installed";
+  const fs::path doc = fs::path(SPECSTREAM_SOURCE_DIR) / "docs" / "tutorial.md";
+  const fs::path dir = e2e::temp_dir("tutorial");
+  const int ran = run_examples(doc, dir, 15);
+  for (const char* f : {"bunny.ply", "bunny-average.png", "bunny-patches.png", "smooth.png",
+                        "enhanced.png", "local.png", "density.png", "bunny-subsampled.ply",
+                        "bunny-run.ply", "bunny-job-average.png"})
+    EXPECT_TRUE(fs::exists(dir / f)) << f;
+  std::printf("%d examples of docs/tutorial.md ran\n", ran);
+  if (!::testing::Test::HasFailure()) fs::remove_all(dir);
 }
 
 // Off a terminal, progress is whole lines (no carriage returns, no bar); with --quiet a
