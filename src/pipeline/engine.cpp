@@ -7,6 +7,8 @@
 #include <tbb/enumerable_thread_specific.h>
 
 #include <algorithm>
+#include <atomic>
+#include <chrono>
 #include <cmath>
 #include <csignal>
 #include <cstdio>
@@ -863,17 +865,35 @@ FilterReport phase_filter(Ctx& c, const std::string& output, const spectral::Fil
   detail::LruCache<Surface> surfaces(c.plan.surface_cache);
   // From a record already read (the patch's own, which it needs anyway for its ranges and
   // neighbours: one read and one decompression per patch instead of two).
+  // Stage times (thread nanoseconds) and per-patch figures for the report. A surface's
+  // Parseval estimate is the same whichever time it is made, so keeping the last one per
+  // patch id is deterministic whatever the cache did.
+  std::atomic<uint64_t> ns_read{0}, ns_dft{0}, ns_filter{0}, ns_blend{0}, ns_write{0};
+  auto ns_since = [](Clock::time_point t0) {
+    return uint64_t(std::chrono::duration_cast<std::chrono::nanoseconds>(Clock::now() - t0).count());
+  };
+  std::vector<float> parseval(count, -1.0f);
+  std::vector<uint32_t> grid_nodes(count, 0);
   auto surface_from = [&](layout::PatchRecord& r) {
     auto s = std::make_shared<Surface>();
     thread_local spectral::Spectrum spectrum;
+    auto t0 = Clock::now();
     spectral::FftEngine::instance().forward(r.grid, spectrum, c.params.spectral.boundary);
-    filtered_surface(prepared_from(r), spectrum, r.weight, chain, s->surface);
+    ns_dft += ns_since(t0);
+    t0 = Clock::now();
+    double change = 0;
+    filtered_surface(prepared_from(r), spectrum, r.weight, chain, s->surface, &change);
+    ns_filter += ns_since(t0);
+    parseval[r.id] = float(change);
+    grid_nodes[r.id] = uint32_t(r.grid.size());
     s->overlap_ids = std::move(r.overlap_ids);  // (the caller needs no more than ranges and neighbours)
     return std::shared_ptr<const Surface>(std::move(s));
   };
   auto make_surface = [&](uint32_t id) {
     layout::PatchRecord r;
+    const auto t0 = Clock::now();
     records.read(id, r);
+    ns_read += ns_since(t0);
     return surface_from(r);
   };
   auto surface_bytes = [](const Surface& s) {
@@ -927,6 +947,7 @@ FilterReport phase_filter(Ctx& c, const std::string& output, const spectral::Fil
     std::vector<Point> points;
     uint64_t refits = 0;
     uint64_t end = 0;  // store index after the patch's last point
+    double sda_rms = 0;
   };
   Progress progress("filter", pts.count(), "points");
   if (next > 0) {
@@ -936,20 +957,28 @@ FilterReport phase_filter(Ctx& c, const std::string& output, const spectral::Fil
     progress.resume_from(last.begin + last.count);
   }
   const uint64_t per_unit = std::max<uint64_t>(1, c.params.unit_points);
+  std::vector<uint32_t> patch_sizes;  // of the patches written in this run, in order
+  double sda_se = 0;
   ordered_stream<Out>(
       next, count, c.plan.in_flight,
       [&](uint32_t id) {
         auto out = std::make_shared<Out>();
         out->id = id;
         layout::PatchRecord r;
+        auto t0 = Clock::now();
         records.read(id, r);  // the interior range and the neighbour list, and the surface
+        ns_read += ns_since(t0);
+        out->sda_rms = r.sda_rms;
         auto home = surfaces.get(id, [&] { return surface_from(r); }, surface_bytes);
         std::vector<std::shared_ptr<const Surface>> nbs;
         nbs.reserve(r.neighbours.size());
         for (uint32_t nb : r.neighbours)
           nbs.push_back(surfaces.get(nb, [&] { return make_surface(nb); }, surface_bytes));
+        t0 = Clock::now();
         for (const auto& range : r.interior_ranges)
           read_range(pts, range.begin, range.count, out->points);
+        ns_read += ns_since(t0);
+        t0 = Clock::now();
         out->end = r.interior_ranges.back().begin + r.interior_ranges.back().count;
         // Walk each neighbour's (ascending) overlap ids alongside the (ascending) interior ids.
         std::vector<size_t> cursor(nbs.size(), 0);
@@ -976,10 +1005,15 @@ FilterReport phase_filter(Ctx& c, const std::string& output, const spectral::Fil
             }
             out->refits += b.refitted;
           }
+        ns_blend += ns_since(t0);
         return out;
       },
       [&](const Out& o) {
+        const auto t0 = Clock::now();
         writer->write(o.points.data(), o.points.size());
+        ns_write += ns_since(t0);
+        patch_sizes.push_back(uint32_t(o.points.size()));
+        sda_se += o.sda_rms * o.sda_rms * double(o.points.size());
         report.refitted_normals += o.refits;
         progress.advance(o.points.size());
         const uint32_t done = o.id + 1;
@@ -989,9 +1023,34 @@ FilterReport phase_filter(Ctx& c, const std::string& output, const spectral::Fil
           checkpoint(done);
         throw_if_interrupted();
       });
+  const auto t_commit = Clock::now();
   writer->commit();
+  ns_write += ns_since(t_commit);
   progress.finish();
   report.surfaces_computed = surfaces.made();
+  report.cpu_read = ns_read * 1e-9;
+  report.cpu_dft = ns_dft * 1e-9;
+  report.cpu_filter_inverse = ns_filter * 1e-9;
+  report.cpu_reconstruction = ns_blend * 1e-9;
+  report.cpu_write = ns_write * 1e-9;
+  if (!patch_sizes.empty()) {
+    uint64_t n = 0;
+    for (uint32_t v : patch_sizes) n += v;
+    report.sda_rms = std::sqrt(sda_se / double(n));
+    std::sort(patch_sizes.begin(), patch_sizes.end());
+    report.patch_points_min = patch_sizes.front();
+    report.patch_points_median = patch_sizes[patch_sizes.size() / 2];
+    report.patch_points_max = patch_sizes.back();
+  }
+  double pe = 0;
+  uint64_t nodes = 0;
+  for (uint32_t id = next; id < count; ++id) {
+    if (parseval[id] < 0) continue;
+    report.parseval_max = std::max(report.parseval_max, double(parseval[id]));
+    pe += double(parseval[id]) * parseval[id];
+    nodes += grid_nodes[id];
+  }
+  if (nodes > 0) report.parseval_rms = std::sqrt(pe / double(nodes));
   if (c.journal) c.journal->record_done("filter");
   return report;
 }

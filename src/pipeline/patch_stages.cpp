@@ -2,6 +2,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <limits>
 
 namespace specstream::pipeline {
 namespace {
@@ -83,16 +84,28 @@ void fit_patch_ranges(std::span<const Point> interior, const geom::NormalCone& c
   out.spacing = mean_spacing(s.uvh, out.interior, s.occupancy);
   const size_t n_interior = s.uvh.size();
   // Overlap: neighbours' points inside the extended box whose normals pass the cone test
-  // widened by overlap_cone_widen (more of the surface around the patch enters its SDA).
+  // widened by overlap_cone_widen (more of the surface around the patch enters its SDA), and
+  // whose height could belong to the patch's surface continued into the overlap band: at most
+  // the band's width times the steepest slope the widened cone allows (plus a few spacings
+  // for noise) beyond the interior's heights. Without the height test, a parallel sheet of the
+  // surface above or below the patch (the far side of a torus' hole under a long arc-shaped
+  // patch, the other side of a thin ear) passes the box and normal tests and its points are
+  // averaged into the grid, pulling the patch's points towards it.
   const double limit = 0.5 * params.layout.max_aperture + params.overlap_cone_widen;
   const double cos_limit = std::cos(std::min(limit, M_PI));
+  double h_lo = std::numeric_limits<double>::infinity(), h_hi = -h_lo;
+  for (const auto& p : s.uvh) h_lo = std::min(h_lo, p.z()), h_hi = std::max(h_hi, p.z());
+  const double band = std::max(out.interior.u0 - out.extended.u0, out.interior.v0 - out.extended.v0);
+  const double margin = band * std::tan(std::min(limit, 80.0 * M_PI / 180)) + 4 * out.spacing;
+  h_lo -= margin;
+  h_hi += margin;
   overlap.clear();
   uint32_t k = 0;
   for (const std::span<const Point> range : candidates)
     for (const Point& c : range) {
       const Eigen::Vector3d local = out.frame.to_local(pos(c));
-      if (out.extended.contains(local.x(), local.y()) &&
-          nrm(c).dot(out.frame.axis_n) >= cos_limit) {
+      if (out.extended.contains(local.x(), local.y()) && local.z() >= h_lo &&
+          local.z() <= h_hi && nrm(c).dot(out.frame.axis_n) >= cos_limit) {
         overlap.push_back(k);
         s.uvh.push_back(local);
       }

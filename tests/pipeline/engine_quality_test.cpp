@@ -17,6 +17,8 @@
 #include <string>
 #include <vector>
 
+#include <nlohmann/json.hpp>
+
 #include "specstream/io/point_stream.hpp"
 #include "specstream/synth/generate.hpp"
 
@@ -146,4 +148,41 @@ TEST(EngineQuality, MatchesInMemoryFilterAtEveryBlockCount) {
 // Another sample of the same surface: two blocks gave 186 far points before the fix.
 TEST(EngineQuality, TwoBlocksOfAnotherScan) {
   check_scan(4, {{4, 65536, 2}, {4, 16384, 8}});
+}
+
+// The run report carries the processing rows of the paper's Table 1 (thread seconds per stage),
+// the patch size statistics and the error estimates, and they agree with the in-memory
+// pipeline's on the same file: same SDA error, comparable Parseval change.
+TEST(EngineReport, StagesPatchStatisticsAndErrorEstimates) {
+  const fs::path dir = temp_dir("report");
+  const std::string in = (dir / "in.ply").string();
+  ASSERT_EQ(0, cli("generate --shape bumpy-torus --points 100000 --noise 0.002 --seed 3 --out " +
+                       in, dir / "log"));
+  ASSERT_EQ(0, cli("filter " + in + " " + (dir / "a.ply").string() + " --filter gaussian --report " +
+                       (dir / "a.json").string(), dir / "log"));
+  const std::string cmd = std::string(SPECSTREAM_CLI) + " run " + in + " " +
+                          (dir / "b.ply").string() + " --job " + (dir / "b.job").string() +
+                          " --filter gaussian --block-points 16384 --report " +
+                          (dir / "b.json").string() + " > " + (dir / "log").string() + " 2>&1";
+  ASSERT_EQ(0, std::system(cmd.c_str()));
+  const auto a = nlohmann::json::parse(file_text(dir / "a.json"));
+  const auto b = nlohmann::json::parse(file_text(dir / "b.json"));
+  for (const char* stage : {"read", "dft", "spectral_and_inverse_dft", "reconstruction", "write"})
+    EXPECT_GT(b["filter_stages_cpu_seconds"][stage].get<double>(), 0.0) << stage;
+  const auto& pp = b["patch_points"];
+  EXPECT_GE(pp["min"].get<uint32_t>(), 1u);
+  EXPECT_LE(pp["min"].get<uint32_t>(), pp["median"].get<uint32_t>());
+  EXPECT_LE(pp["median"].get<uint32_t>(), pp["max"].get<uint32_t>());
+  EXPECT_NEAR(pp["mean"].get<double>(), 100000.0 / b["patches"].get<double>(), 1e-9);
+  const double sda_a = a["sda_rms"], sda_b = b["sda_rms"];
+  EXPECT_NEAR(sda_b, sda_a, 0.1 * sda_a);
+  const double pe_a = a["parseval_error_rms"], pe_b = b["parseval_error_rms"];
+  EXPECT_GT(pe_b, 0.5 * pe_a);
+  EXPECT_LT(pe_b, 2.0 * pe_a);
+  const std::string log = file_text(dir / "log");
+  EXPECT_NE(log.find("  filter stages (thread s): read "), std::string::npos) << log;
+  EXPECT_NE(log.find("  patches: "), std::string::npos) << log;
+  std::printf("[ figure ] SDA rms in memory %.5f, out of core %.5f; Parseval rms %.5f / %.5f\n",
+              sda_a, sda_b, pe_a, pe_b);
+  fs::remove_all(dir);
 }

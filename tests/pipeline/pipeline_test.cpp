@@ -7,6 +7,7 @@
 #include <cmath>
 #include <cstring>
 
+#include "specstream/pipeline/patch_stages.hpp"
 #include "specstream/pipeline/spectral_model.hpp"
 #include "specstream/synth/generate.hpp"
 #include "specstream/synth/measure.hpp"
@@ -230,4 +231,50 @@ TEST(Pipeline, OutputBarelyDependsOnTheLayout) {
               rms / sigma);
   EXPECT_NE(model_a.stats().patches, model_b.stats().patches);
   EXPECT_LT(rms, 0.15 * sigma);
+}
+
+// A patch's overlap takes in the neighbours' points that continue its surface into the overlap
+// band, and not those of a parallel sheet of the surface above or below it (the far side of a
+// torus' hole under a long arc-shaped patch, the other side of a thin plate) even though they
+// lie over the extended box with normals inside the cone.
+TEST(Pipeline, OverlapIgnoresAParallelSheet) {
+  std::vector<Point> interior, candidates;
+  auto point = [](double x, double y, double z) {
+    Point p{};
+    p.p[0] = x, p.p[1] = y, p.p[2] = z;
+    p.n[2] = 1;
+    return p;
+  };
+  for (int j = 0; j < 40; ++j)
+    for (int i = 0; i < 40; ++i) interior.push_back(point(i * 0.025, j * 0.025, 0.002 * ((i + j) % 3)));
+  // The band around the interior (the patch's own surface, slightly curved) and a sheet 0.6
+  // above the whole extended box: 24 spacings up, beyond the 0.1-wide band's rise at the
+  // steepest slope the widened cone allows (67.5 degrees: 0.24) plus 4 spacings of noise.
+  size_t band = 0;
+  for (int j = -4; j < 44; ++j)
+    for (int i = -4; i < 44; ++i) {
+      if (i < 0 || j < 0 || i >= 40 || j >= 40) {
+        const double x = i * 0.025, y = j * 0.025;
+        candidates.push_back(point(x, y, 0.05 * (std::max(0.0, -x) + std::max(0.0, x - 0.975))));
+        ++band;
+      }
+      candidates.push_back(point(i * 0.025 + 0.01, j * 0.025 + 0.01, 0.6));
+    }
+  geom::NormalCone cone;
+  cone.axis = Eigen::Vector3d::UnitZ();
+  cone.half_angle = 0;
+  pipeline::SpectralParams params;
+  pipeline::PatchScratch scratch;
+  pipeline::PreparedPatch patch;
+  sda::HeightGrid grid;
+  std::vector<uint32_t> overlap;
+  pipeline::fit_patch(interior, cone, candidates, params, scratch, patch, grid, overlap);
+  size_t sheet = 0, kept_band = 0;
+  for (uint32_t k : overlap) (candidates[k].p[2] > 0.5 ? sheet : kept_band) += 1;
+  EXPECT_EQ(sheet, 0u) << "points of the parallel sheet entered the overlap";
+  EXPECT_GT(kept_band, band / 4) << "the band's own points were not taken in";
+  // And the grid stays on the patch's surface.
+  float hmax = 0;
+  for (float h : grid.h) hmax = std::max(hmax, std::abs(h));
+  EXPECT_LT(hmax, 0.05) << "the SDA grid was pulled towards the sheet";
 }

@@ -55,6 +55,17 @@ void run_job_filter(const FilterOptions& o) {
     j["surfaces_computed"] = r.surfaces_computed;
     j["refitted_normals"] = r.refitted_normals;
     j["seconds"]["total"] = r.seconds;
+    j["filter_stages_cpu_seconds"] = {{"read", r.cpu_read},
+                                      {"dft", r.cpu_dft},
+                                      {"spectral_and_inverse_dft", r.cpu_filter_inverse},
+                                      {"reconstruction", r.cpu_reconstruction},
+                                      {"write", r.cpu_write}};
+    j["patch_points"] = {{"min", r.patch_points_min},
+                         {"median", r.patch_points_median},
+                         {"max", r.patch_points_max}};
+    j["sda_rms"] = r.sda_rms;
+    j["parseval_error_max"] = r.parseval_max;
+    j["parseval_error_rms"] = r.parseval_rms;
     j["points_per_second"] = r.points / r.seconds;
     j["peak_private_memory_bytes"] = r.peak_private;
     j["memory_budget_bytes"] = engine.memory;

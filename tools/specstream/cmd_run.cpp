@@ -52,7 +52,21 @@ nlohmann::ordered_json report_json(const RunOptions& o, const pipeline::JobSpec&
                   {"sda_and_records", r.layout.seconds_records},
                   {"filter", r.filter.seconds},
                   {"total", r.seconds}};
+  // The processing rows of the paper's Table 1, in thread seconds over the workers.
+  j["filter_stages_cpu_seconds"] = {{"read", r.filter.cpu_read},
+                                    {"dft", r.filter.cpu_dft},
+                                    {"spectral_and_inverse_dft", r.filter.cpu_filter_inverse},
+                                    {"reconstruction", r.filter.cpu_reconstruction},
+                                    {"write", r.filter.cpu_write}};
   j["points_per_second"] = r.seconds > 0 ? r.layout.points / r.seconds : 0.0;
+  j["patch_points"] = {{"min", r.filter.patch_points_min},
+                       {"median", r.filter.patch_points_median},
+                       {"max", r.filter.patch_points_max},
+                       {"mean", r.layout.patches ? double(r.layout.points) / r.layout.patches : 0.0}};
+  // Over the patches this run filtered (all of them unless it was resumed in its filter phase).
+  j["sda_rms"] = r.filter.sda_rms;
+  j["parseval_error_max"] = r.filter.parseval_max;
+  j["parseval_error_rms"] = r.filter.parseval_rms;
   j["refitted_normals"] = r.filter.refitted_normals;
   j["peak_private_memory_bytes"] = r.peak_private;
   j["memory_budget_bytes"] = spec.params.memory;
@@ -91,7 +105,7 @@ void run(const RunOptions& o) {
          " is its output (add --force to run it again)");
   } else {
     std::string line = r.resumed ? "run (resumed):" : "run:";
-    char buf[160];
+    char buf[256];
     for (const auto& p : r.phases) {
       if (p.skipped)
         std::snprintf(buf, sizeof buf, " %s done before;", p.name.c_str());
@@ -107,6 +121,20 @@ void run(const RunOptions& o) {
                   static_cast<unsigned long long>(r.layout.points), r.layout.patches, r.seconds);
     note(line + buf + format_bytes(r.peak_private) + " (budget " +
          format_bytes(spec.params.memory) + ")");
+    const auto& f = r.filter;
+    if (f.patch_points_max > 0) {
+      std::snprintf(buf, sizeof buf,
+                    "  filter stages (thread s): read %.2f, DFT %.2f, filter + inverse DFT %.2f, "
+                    "reconstruction %.2f, write %.2f",
+                    f.cpu_read, f.cpu_dft, f.cpu_filter_inverse, f.cpu_reconstruction, f.cpu_write);
+      note(buf);
+      std::snprintf(buf, sizeof buf,
+                    "  patches: %u..%u points (median %u); SDA rms %.4g; Parseval change max %.4g, "
+                    "rms %.4g",
+                    f.patch_points_min, f.patch_points_max, f.patch_points_median, f.sda_rms,
+                    f.parseval_max, f.parseval_rms);
+      note(buf);
+    }
     if (r.dropped_points)
       note("warning: " + o.input + ": " + std::to_string(r.dropped_points) +
            " invalid points were skipped");

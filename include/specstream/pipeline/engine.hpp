@@ -63,6 +63,16 @@ struct FilterReport {
   uint64_t surfaces_computed = 0;  // filtered surfaces made (>= patches; the rest came cached)
   double seconds = 0;
   uint64_t peak_private = 0;
+  // Thread seconds per stage (summed over the workers, so they may exceed the wall time), the
+  // rows of the paper's Table 1 that processing has: reading records and points, forward DFT,
+  // spectral filtering with the inverse DFT, reconstruction (blending at the points), writing.
+  double cpu_read = 0, cpu_dft = 0, cpu_filter_inverse = 0, cpu_reconstruction = 0,
+         cpu_write = 0;
+  // Over the patches this run filtered: points per patch, the SDA error (RMS over their
+  // points) and the Parseval estimate of each patch's change ||x - y||_2 (max, and RMS per
+  // grid node), in model units.
+  uint32_t patch_points_min = 0, patch_points_median = 0, patch_points_max = 0;
+  double sda_rms = 0, parseval_max = 0, parseval_rms = 0;
 };
 
 // ---- resumable jobs (`specstream run`, `specstream layout`) ------------------------------
