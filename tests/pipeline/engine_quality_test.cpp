@@ -174,6 +174,10 @@ TEST(EngineReport, StagesPatchStatisticsAndErrorEstimates) {
   EXPECT_LE(pp["min"].get<uint32_t>(), pp["median"].get<uint32_t>());
   EXPECT_LE(pp["median"].get<uint32_t>(), pp["max"].get<uint32_t>());
   EXPECT_NEAR(pp["mean"].get<double>(), 100000.0 / b["patches"].get<double>(), 1e-9);
+  const auto& pa = a["patch_points"];  // the in-memory report has the same statistics
+  EXPECT_LE(pa["min"].get<uint32_t>(), pa["median"].get<uint32_t>());
+  EXPECT_LE(pa["median"].get<uint32_t>(), pa["max"].get<uint32_t>());
+  EXPECT_NEAR(pa["mean"].get<double>(), 100000.0 / a["patches"].get<double>(), 1e-9);
   const double sda_a = a["sda_rms"], sda_b = b["sda_rms"];
   EXPECT_NEAR(sda_b, sda_a, 0.1 * sda_a);
   const double pe_a = a["parseval_error_rms"], pe_b = b["parseval_error_rms"];

@@ -1,5 +1,6 @@
 // `specstream filter IN OUT --filter SPEC`: the spectral pipeline, in memory for a point file or
 // store, out of core for a laid-out job directory.
+#include <algorithm>
 #include <chrono>
 #include <cmath>
 #include <cstdio>
@@ -147,6 +148,16 @@ void run_filter(const FilterOptions& o) {
     r["points_out"] = out.size();
     r["patches"] = ms.patches;
     r["mean_points_per_patch"] = double(out.size()) / std::max(1u, ms.patches);
+    {
+      std::vector<uint32_t> sizes;
+      for (const auto& p : model.layout().patches) sizes.push_back(uint32_t(p.points.size()));
+      std::sort(sizes.begin(), sizes.end());
+      if (!sizes.empty())
+        r["patch_points"] = {{"min", sizes.front()},
+                             {"median", sizes[sizes.size() / 2]},
+                             {"max", sizes.back()},
+                             {"mean", double(out.size()) / sizes.size()}};
+    }
     r["overlap_points"] = ms.overlap_points;
     r["grid_cells"] = ms.grid_cells;
     r["sda_rms"] = ms.sda_rms;
