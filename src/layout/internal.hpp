@@ -1,22 +1,20 @@
 // Internal pieces of the layout build shared between its source files.
 #pragma once
 
-#include "specstream/core/memory.hpp"
-#include <sys/mman.h>
-
 #include <Eigen/Core>
 #include <cstdint>
 #include <span>
 #include <vector>
 
+#include "specstream/core/memory.hpp"
 #include "specstream/layout/layout.hpp"
 
 namespace specstream::layout::detail {
 
-
 struct MergeInput {
-  std::span<const Eigen::Vector3d> normals_in_order;  // normals permuted into bsp.order
-  std::span<const Eigen::Vector3d> positions_in_order;
+  // Group normals of all leaves (leaf l: [group_begin, group_end) of its LeafPatch).
+  std::span<const Eigen::Vector3d> group_normals;
+  std::span<const Eigen::Vector3d> positions_in_order;  // positions permuted into bsp.order
   std::span<const LeafPatch> leaves;
   std::span<const uint32_t> nb_offsets, nb;  // leaf graph (CSR)
   // First leaf id of each merge block after the first (ascending; empty: one block). Blocks

@@ -4,6 +4,8 @@
 #include <tbb/blocked_range.h>
 #include <tbb/parallel_for.h>
 
+#include <Eigen/Cholesky>
+#include <Eigen/Eigenvalues>
 #include <algorithm>
 #include <chrono>
 #include <string>
@@ -23,6 +25,11 @@ struct ConeScratch {
   geom::MiniballSolver solver;
   std::vector<Eigen::Vector3d> buf;
 };
+struct GroupScratch {
+  std::vector<uint32_t> ids;
+  std::vector<double> dev;
+  std::vector<std::pair<uint32_t, uint32_t>> stack;
+};
 ConeScratch& cone_scratch() {
   thread_local ConeScratch s;
   return s;
@@ -40,6 +47,10 @@ void check_params(const LayoutParams& p) {
   if (!(p.max_patch_extent >= 0)) throw UsageError("layout: max_patch_extent must be >= 0");
   if (!(p.neighbour_tolerance >= 0)) throw UsageError("layout: neighbour_tolerance must be >= 0");
   if (!(p.nc_epsilon > 0)) throw UsageError("layout: nc_epsilon must be > 0");
+  if (p.normal_group_points < 1) throw UsageError("layout: normal_group_points must be >= 1");
+  if (!(p.min_group_resultant > 0) || !(p.min_group_resultant <= 1))
+    throw UsageError("layout: min_group_resultant must be in (0, 1]");
+  if (!(p.group_coherence > 0)) throw UsageError("layout: group_coherence must be > 0");
 }
 
 // Spacing estimate for a leaf: a nearly planar region of k points with area A inside a box of
@@ -88,6 +99,173 @@ std::vector<uint32_t> merge_block_starts(const bsp::BspTree& t, std::span<const 
 
 }  // namespace
 
+// The groups are the leaves of a small BSP over `ids` built with the clustering's own rule
+// (median on the longest axis of the tight box, ties on the coordinate broken by index): first
+// down to <= normal_group_points points; each such candidate group is then averaged only if
+// its normals scatter like noise (no trend over the position, no scatter concentrated in a
+// few normals, no opposed normals; docs/layout.md section 2), and otherwise split in halves
+// by the same rule, each a candidate in turn. Groups of fewer than kMinAveraged points give
+// their raw normals. The partition is a function of the set of ids alone, groups are emitted
+// depth first (left first) and every sum runs in ascending id order, so the result depends
+// neither on the order of `ids` (which differs between the clustering's test and the final
+// leaf) nor on the thread count.
+// Sum of squares explained by the least-squares fit on the first P regressors (fixed sizes:
+// no allocation per group). A relative ridge keeps degenerate layouts (collinear points)
+// solvable.
+template <int P>
+double explained_variance(const Eigen::Matrix<double, 5, 5>& ata,
+                          const Eigen::Matrix<double, 5, 3>& aty) {
+  Eigen::Matrix<double, P, P> a = ata.template topLeftCorner<P, P>();
+  const Eigen::Matrix<double, P, 3> y = aty.template topRows<P>();
+  const double ridge = 1e-12 * a.trace() / P + 1e-300;
+  for (int q = 0; q < P; ++q) a(q, q) += ridge;
+  const Eigen::Matrix<double, P, 3> coef = a.ldlt().solve(y);
+  return (y.transpose() * coef).trace();
+}
+
+// Smallest group that is averaged: below it the F test has too few degrees of freedom to tell
+// a crease from noise (a 4-point group across a 60-degree crease passes it).
+constexpr uint32_t kMinAveraged = 8;
+// Ratio of the mean to the median squared deviation above which a group's scatter counts as
+// concentrated in a few normals (noise: ~1.4; heavy-tailed estimated normals: up to ~3).
+constexpr double kConcentrated = 6;
+
+bool group_normals(std::span<const uint32_t> ids, std::span<const Point> points,
+                   std::span<const Eigen::Vector3d> unit_normals, const LayoutParams& params,
+                   std::vector<Eigen::Vector3d>& out) {
+  const size_t base = out.size();
+  const uint32_t g = std::max<uint32_t>(1, params.normal_group_points);
+  if (g == 1) {
+    for (uint32_t i : ids) out.push_back(unit_normals[i]);
+    return true;
+  }
+  thread_local GroupScratch s;
+  s.ids.assign(ids.begin(), ids.end());
+  s.stack.clear();
+  s.stack.emplace_back(0u, uint32_t(s.ids.size()));
+  const double min_len = params.min_group_resultant;
+  auto split = [&](uint32_t b, uint32_t e) {
+    uint32_t* first = s.ids.data() + b;
+    uint32_t* last = s.ids.data() + e;
+    Box3 box;
+    for (const uint32_t* q = first; q != last; ++q) box.add(points[*q].p);
+    const int axis = box.longest_axis();
+    uint32_t* mid = first + (e - b) / 2;
+    std::nth_element(first, mid, last, [&](uint32_t x, uint32_t y) {
+      const double px = points[x].p[axis], py = points[y].p[axis];
+      return px < py || (px == py && x < y);
+    });
+    return uint32_t(mid - s.ids.data());
+  };
+  while (!s.stack.empty()) {
+    const auto [b, e] = s.stack.back();
+    s.stack.pop_back();
+    const uint32_t m = e - b;
+    if (m > g) {
+      const uint32_t mid = split(b, e);
+      s.stack.emplace_back(mid, e);  // right after left
+      s.stack.emplace_back(b, mid);
+      continue;
+    }
+    if (m < kMinAveraged) {
+      std::sort(s.ids.data() + b, s.ids.data() + e);
+      for (uint32_t k = b; k < e; ++k) out.push_back(unit_normals[s.ids[k]]);
+      continue;
+    }
+    // Regression of the normals on the in-plane position (F test): under pure noise the p
+    // terms of the fit explain about p of the m - 1 degrees of freedom of the scatter, so
+    // F = (explained / p) / (residual / (m - 1 - p)) ~ 1. A larger F means the normals turn
+    // coherently across the group (curvature, a crease) and averaging would hide it: the
+    // group is split in halves, each tested in turn. The fit is linear in the two in-plane
+    // coordinates, plus their quadratic terms from 12 points on (normals of a smooth surface
+    // sampled over a quarter of a bump's period are far from linear).
+    std::sort(s.ids.data() + b, s.ids.data() + e);
+    auto position = [&](uint32_t i) {
+      return Eigen::Vector3d(points[i].p[0], points[i].p[1], points[i].p[2]);
+    };
+    Eigen::Vector3d xc = Eigen::Vector3d::Zero(), sum = Eigen::Vector3d::Zero();
+    for (uint32_t k = b; k < e; ++k) {
+      xc += position(s.ids[k]);
+      sum += unit_normals[s.ids[k]];
+    }
+    xc /= double(m);
+    const Eigen::Vector3d nm = sum / double(m);
+    Eigen::Matrix3d cxx = Eigen::Matrix3d::Zero();
+    for (uint32_t k = b; k < e; ++k) {
+      const Eigen::Vector3d dx = position(s.ids[k]) - xc;
+      cxx += dx * dx.transpose();
+    }
+    Eigen::SelfAdjointEigenSolver<Eigen::Matrix3d> es;
+    es.computeDirect(cxx);
+    // The two largest principal directions span the group's plane (eigenvalues ascending).
+    const Eigen::Vector3d eu = es.eigenvectors().col(2), ev = es.eigenvectors().col(1);
+    const int p = m >= 12 ? 5 : 2;
+    using Vec5 = Eigen::Matrix<double, 5, 1>;
+    Eigen::Matrix<double, 5, 5> ata = Eigen::Matrix<double, 5, 5>::Zero();
+    Eigen::Matrix<double, 5, 3> aty = Eigen::Matrix<double, 5, 3>::Zero();
+    Vec5 mean_row = Vec5::Zero();
+    double total = 0;
+    auto row_of = [&](uint32_t i) {
+      const Eigen::Vector3d dx = position(i) - xc;
+      const double u = dx.dot(eu), v = dx.dot(ev);
+      Vec5 r;
+      r << u, v, u * u, u * v, v * v;
+      return r;
+    };
+    for (uint32_t k = b; k < e; ++k) mean_row += row_of(s.ids[k]);
+    mean_row /= double(m);
+    for (uint32_t k = b; k < e; ++k) {
+      const Vec5 r = row_of(s.ids[k]) - mean_row;
+      const Eigen::Vector3d dn = unit_normals[s.ids[k]] - nm;
+      ata += r * r.transpose();
+      aty += r * dn.transpose();
+      total += dn.squaredNorm();
+    }
+    const double explained = std::clamp(
+        p == 5 ? explained_variance<5>(ata, aty) : explained_variance<2>(ata, aty), 0.0, total);
+    const double residual = total - explained;
+    if (explained * double(int(m) - 1 - p) > p * params.group_coherence * residual &&
+        explained > 0) {
+      const uint32_t mid = split(b, e);
+      s.stack.emplace_back(mid, e);
+      s.stack.emplace_back(b, mid);
+      continue;
+    }
+    // Scatter concentrated in a few normals while the others agree (a crease, a thin part, a
+    // few opposed normals) is no noise: under noise the mean squared deviation is ~1.4 times
+    // the median one (chi-square with 2 degrees of freedom), with a few far normals among
+    // agreeing ones it is many times larger. Such a group is split like a trend.
+    // Opposed normals (more than 120 degrees from the mean; sign-corrected noise stays within
+    // ~100) are two sides of something thin, or wrong signs: never averaged either.
+    {
+      s.dev.clear();
+      const double nm_len2 = nm.squaredNorm();
+      bool opposed = false;
+      for (uint32_t k = b; k < e; ++k) {
+        s.dev.push_back((unit_normals[s.ids[k]] - nm).squaredNorm());
+        const double d = unit_normals[s.ids[k]].dot(nm);
+        opposed |= d < 0 && d * d > 0.25 * nm_len2;
+      }
+      std::nth_element(s.dev.begin(), s.dev.begin() + m / 2, s.dev.end());
+      const double median = s.dev[m / 2];
+      if (opposed || total > kConcentrated * median * double(m)) {
+        const uint32_t mid = split(b, e);
+        s.stack.emplace_back(mid, e);
+        s.stack.emplace_back(b, mid);
+        continue;
+      }
+    }
+    const double len = sum.norm();
+    if (!(len >= min_len * double(m))) {
+      out.resize(base);
+      for (uint32_t i : ids) out.push_back(unit_normals[i]);
+      return false;
+    }
+    out.push_back(sum / len);
+  }
+  return true;
+}
+
 PatchLayout build_layout(std::span<const Point> points, const LayoutParams& params) {
   check_params(params);
   const auto t_start = Clock::now();
@@ -109,32 +287,72 @@ PatchLayout build_layout(std::span<const Point> points, const LayoutParams& para
     }
   });
 
-  // 1. Clustering: the BSP stops at the first node of <= leaf_max points whose cone holds.
+  // 1. Clustering: the BSP stops at the first node of <= leaf_max points whose group normals'
+  // cone holds.
   auto t0 = Clock::now();
   const double max_half = 0.5 * params.max_aperture;
   bsp::BspParams bp;
   bp.leaf_size = params.leaf_max;
   auto accept = [&](std::span<const uint32_t> ids, const Box3&) {
     ConeScratch& s = cone_scratch();
-    s.buf.resize(ids.size());
-    for (size_t k = 0; k < ids.size(); ++k) s.buf[k] = normals[ids[k]];
+    s.buf.clear();
+    if (!group_normals(ids, points, normals, params, s.buf)) return false;
     return s.solver.cone(s.buf).half_angle <= max_half;
   };
   out.bsp = bsp::build_bsp(points, bp, accept);
   const bsp::BspTree& tree = out.bsp;
 
-  std::vector<Eigen::Vector3d> nrm_ord, pos_ord;
-  resize_with_huge_pages(nrm_ord, n);
+  std::vector<Eigen::Vector3d> pos_ord;
   resize_with_huge_pages(pos_ord, n);
   tbb::parallel_for(tbb::blocked_range<size_t>(0, n, 1 << 14), [&](const auto& r) {
     for (size_t k = r.begin(); k != r.end(); ++k) {
       const uint32_t i = tree.order[k];
-      nrm_ord[k] = normals[i];
       pos_ord[k] = Eigen::Vector3d(points[i].p[0], points[i].p[1], points[i].p[2]);
     }
   });
   const uint32_t nleaves = uint32_t(tree.leaves.size());
   out.leaves.resize(nleaves);
+  // Group normals of the leaves, computed once: fixed chunks of leaves (never derived from the
+  // thread count) fill chunk-local arrays in parallel, which are then concatenated in chunk
+  // order. A leaf the clustering accepted without the test (one point, or the depth guard)
+  // may fall back to its raw normals, so the counts are only known afterwards.
+  auto leaf_ids = [&](uint32_t l) {
+    const auto& nd = tree.nodes[tree.leaves[l]];
+    return std::span<const uint32_t>(tree.order).subspan(nd.begin, nd.count());
+  };
+  {
+    constexpr uint32_t kChunk = 512;
+    const uint32_t nchunks = (nleaves + kChunk - 1) / kChunk;
+    std::vector<std::vector<Eigen::Vector3d>> chunk_groups(nchunks);
+    tbb::parallel_for(tbb::blocked_range<uint32_t>(0, nchunks, 1), [&](const auto& r) {
+      for (uint32_t c = r.begin(); c != r.end(); ++c) {
+        std::vector<Eigen::Vector3d>& buf = chunk_groups[c];
+        for (uint32_t l = c * kChunk; l < std::min(nleaves, (c + 1) * kChunk); ++l) {
+          out.leaves[l].group_begin = uint32_t(buf.size());
+          group_normals(leaf_ids(l), points, normals, params, buf);
+          out.leaves[l].group_end = uint32_t(buf.size());
+        }
+      }
+    });
+    std::vector<uint64_t> chunk_offset(nchunks + 1, 0);
+    for (uint32_t c = 0; c < nchunks; ++c)
+      chunk_offset[c + 1] = chunk_offset[c] + chunk_groups[c].size();
+    if (chunk_offset[nchunks] > UINT32_MAX)
+      throw UsageError("layout: block too large for 32-bit ids");
+    resize_with_huge_pages(out.group_normals, chunk_offset[nchunks]);
+    tbb::parallel_for(tbb::blocked_range<uint32_t>(0, nchunks, 1), [&](const auto& r) {
+      for (uint32_t c = r.begin(); c != r.end(); ++c) {
+        std::copy(chunk_groups[c].begin(), chunk_groups[c].end(),
+                  out.group_normals.begin() + chunk_offset[c]);
+        std::vector<Eigen::Vector3d>().swap(chunk_groups[c]);
+        for (uint32_t l = c * kChunk; l < std::min(nleaves, (c + 1) * kChunk); ++l) {
+          out.leaves[l].group_begin += uint32_t(chunk_offset[c]);
+          out.leaves[l].group_end += uint32_t(chunk_offset[c]);
+        }
+      }
+    });
+    out.stats.normal_groups = chunk_offset[nchunks];
+  }
   tbb::parallel_for(tbb::blocked_range<uint32_t>(0, nleaves, 64), [&](const auto& r) {
     ConeScratch& s = cone_scratch();
     for (uint32_t l = r.begin(); l != r.end(); ++l) {
@@ -147,11 +365,12 @@ PatchLayout build_layout(std::span<const Point> points, const LayoutParams& para
       Eigen::Vector3d c = Eigen::Vector3d::Zero();
       for (uint32_t k = nd.begin; k < nd.end; ++k) c += pos_ord[k];
       lp.centroid = c / double(nd.count());
-      lp.cone = s.solver.cone(std::span<const Eigen::Vector3d>(nrm_ord).subspan(nd.begin,
-                                                                                 nd.count()));
+      lp.cone = s.solver.cone(std::span<const Eigen::Vector3d>(out.group_normals)
+                                  .subspan(lp.group_begin, lp.group_end - lp.group_begin));
       lp.spacing = spacing_of(tree, lp.node);
     }
   });
+  std::vector<Eigen::Vector3d>().swap(normals);  // only group normals are used from here
   out.stats.leaf_patches = nleaves;
   for (const auto& lp : out.leaves)
     if (lp.end - lp.begin < params.leaf_min) ++out.stats.leaves_below_min;
@@ -188,7 +407,7 @@ PatchLayout build_layout(std::span<const Point> points, const LayoutParams& para
   t0 = Clock::now();
   const std::vector<uint32_t> block_starts =
       merge_block_starts(tree, out.leaves, params.merge_block_points);
-  detail::MergeInput mi{nrm_ord, pos_ord, out.leaves, out.leaf_neighbour_offsets,
+  detail::MergeInput mi{out.group_normals, pos_ord, out.leaves, out.leaf_neighbour_offsets,
                         out.leaf_neighbours, block_starts};
   detail::MergeStats ms;
   const std::vector<uint32_t> root_of = detail::merge_patches(mi, params, ms);
@@ -220,9 +439,10 @@ PatchLayout build_layout(std::span<const Point> points, const LayoutParams& para
         P.box.add(lp.box);
         for (uint32_t k = lp.begin; k < lp.end; ++k) {
           P.points.push_back(tree.order[k]);
-          s.buf.push_back(nrm_ord[k]);
           c += pos_ord[k];
         }
+        s.buf.insert(s.buf.end(), out.group_normals.begin() + lp.group_begin,
+                     out.group_normals.begin() + lp.group_end);
         for (uint32_t k = out.leaf_neighbour_offsets[l]; k < out.leaf_neighbour_offsets[l + 1];
              ++k) {
           const uint32_t other = patch_id[root_of[out.leaf_neighbours[k]]];

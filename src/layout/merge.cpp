@@ -128,6 +128,10 @@ class Merger {
 
  private:
   uint32_t nleaves() const { return uint32_t(in_.leaves.size()); }
+  std::span<const Eigen::Vector3d> group_normals_of(uint32_t l) const {
+    const LeafPatch& lp = in_.leaves[l];
+    return in_.group_normals.subspan(lp.group_begin, lp.group_end - lp.group_begin);
+  }
 
   // Neighbour leaves of leaf l in the current view of the graph (phase 1: same block only).
   template <class F>
@@ -144,6 +148,7 @@ class Merger {
     st_.assign(n, PatchState{});
     leaves_.assign(n, {});
     nb_.assign(n, {});
+    dead_.assign(n, {});
     leaf_patch_.resize(n);
     outside_.resize(n);
     sole_.resize(n);
@@ -158,7 +163,7 @@ class Merger {
         for (uint32_t k = lp.begin; k < lp.end; ++k) ps.sum += in_.positions_in_order[k];
         ps.centre = ps.sum / double(ps.count);
         ps.box = lp.box;
-        const auto normals = in_.normals_in_order.subspan(lp.begin, ps.count);
+        const auto normals = group_normals_of(l);
         const geom::Ball ball = s.solver.solve(normals);
         ps.nsup = ball.support_size;
         for (int q = 0; q < ps.nsup; ++q) ps.support[q] = normals[ball.support[q]];
@@ -225,25 +230,42 @@ class Merger {
       if (st_[a].alive)
         for (uint32_t b : nb_[a])
           if (b > a) pairs.emplace_back(a, b);
-    std::vector<Evaluation> evals(pairs.size());
+    // Pairs known infeasible (from phase 1) are not evaluated again.
+    pairs.erase(std::remove_if(pairs.begin(), pairs.end(),
+                               [&](const auto& pr) { return is_dead(pr.first, pr.second); }),
+                pairs.end());
+    // Only Phi and feasibility are kept here (a full Evaluation with its supports is ~6x the
+    // size, which for millions of initial pairs is gigabytes).
+    std::vector<double> phis(pairs.size());
+    std::vector<uint8_t> feasible(pairs.size());
     tbb::parallel_for(tbb::blocked_range<size_t>(0, pairs.size(), 32), [&](const auto& r) {
-      for (size_t i = r.begin(); i != r.end(); ++i)
-        evals[i] = evaluate(pairs[i].first, pairs[i].second);
+      for (size_t i = r.begin(); i != r.end(); ++i) {
+        const Evaluation ev = evaluate(pairs[i].first, pairs[i].second);
+        phis[i] = ev.phi;
+        feasible[i] = ev.ok;
+      }
     });
     std::vector<Entry> heap;
     heap.reserve(pairs.size());
     for (size_t i = 0; i < pairs.size(); ++i) {
-      if (evals[i].ok)
-        heap.push_back({evals[i].phi, pairs[i].first, pairs[i].second, st_[pairs[i].first].version,
+      if (feasible[i]) {
+        heap.push_back({phis[i], pairs[i].first, pairs[i].second, st_[pairs[i].first].version,
                         st_[pairs[i].second].version});
-      else
+      } else {
         ++stats.rejected;
+        mark_dead(pairs[i].first, pairs[i].second);
+      }
     }
-    std::vector<Evaluation>().swap(evals);
+    std::vector<double>().swap(phis);
+    std::vector<uint8_t>().swap(feasible);
+    std::vector<std::pair<uint32_t, uint32_t>>().swap(pairs);
     std::priority_queue<Entry, std::vector<Entry>, std::greater<Entry>> queue(
         std::greater<Entry>(), std::move(heap));
 
+    // Local, not thread-local: the evaluations below may run nested parallel work, during
+    // which this thread can pick up another block's loop.
     std::vector<Evaluation> around;
+    std::vector<uint32_t> live;
     while (!queue.empty()) {
       const Entry e = queue.top();
       queue.pop();
@@ -253,12 +275,24 @@ class Merger {
       const Evaluation ev = evaluate(e.a, e.b);  // unchanged patches: same feasibility
       if (!ev.ok) {
         ++stats.rejected;
+        mark_dead(e.a, e.b);
         continue;
       }
       apply_merge(e.a, e.b, ev);
       ++stats.merges;
-      // Re-evaluate every pair touching the merged patch.
-      const std::vector<uint32_t>& nbs = nb_[e.a];
+      // Re-evaluate every pair touching the merged patch, except those known infeasible: a
+      // neighbour infeasible with either part is infeasible with the union (every condition
+      // is monotone under union), and apply_merge carried those over.
+      const std::vector<uint32_t>& dead = dead_[e.a];
+      live.clear();
+      {
+        size_t d = 0;
+        for (uint32_t k : nb_[e.a]) {
+          while (d < dead.size() && dead[d] < k) ++d;
+          if (d == dead.size() || dead[d] != k) live.push_back(k);
+        }
+      }
+      const std::vector<uint32_t>& nbs = live;
       around.assign(nbs.size(), Evaluation{});
       auto eval_range = [&](size_t lo2, size_t hi2) {
         for (size_t i = lo2; i < hi2; ++i) around[i] = evaluate(e.a, nbs[i]);
@@ -272,6 +306,7 @@ class Merger {
       for (size_t i = 0; i < nbs.size(); ++i) {
         if (!around[i].ok) {
           ++stats.rejected;
+          mark_dead(e.a, nbs[i]);
           continue;
         }
         const uint32_t x = std::min(e.a, nbs[i]), y = std::max(e.a, nbs[i]);
@@ -321,13 +356,11 @@ class Merger {
       for (uint32_t l : leaves_[pid]) {
         const double reach = (leaf_centre_[l] - ball.centre).norm() + leaf_radius_[l];
         if (reach <= r_ball || reach * reach <= ball.squared_radius + 0.5 * tol) continue;
-        const LeafPatch& lp = in_.leaves[l];
-        for (uint32_t k = lp.begin; k < lp.end; ++k) {
-          const double e = (in_.normals_in_order[k] - ball.centre).squaredNorm() -
-                           ball.squared_radius;
+        for (const Eigen::Vector3d& v : group_normals_of(l)) {
+          const double e = (v - ball.centre).squaredNorm() - ball.squared_radius;
           if (e > worst) {
             worst = e;
-            violator = &in_.normals_in_order[k];
+            violator = &v;
           }
         }
       }
@@ -356,6 +389,15 @@ class Merger {
     geom::Ball ball;
     for (;;) {
       ball = s.solver.solve(s.buf);
+      // The subset's cone is the narrowest holding the subset, so it is never wider than the
+      // union's: once it breaks the bound the pair is infeasible, without scanning the rest.
+      // (Opposed normals, e.g. wrongly signed ones, end most infeasible pairs right here.)
+      {
+        Support sub;
+        for (int q = 0; q < ball.support_size; ++q) sub[q] = s.buf[ball.support[q]];
+        if (2 * half_from_support(ball.centre, sub, ball.support_size) > p_.max_aperture)
+          return ev;
+      }
       const Eigen::Vector3d* violator = worst_outside(i, j, ball);
       if (!violator) break;
       s.buf.push_back(*violator);
@@ -364,9 +406,8 @@ class Merger {
         for (uint32_t q = 0; q < s.buf.size(); ++q) s.first.push_back(q);
         for (uint32_t pid : {i, j})
           for (uint32_t l : leaves_[pid]) {
-            const LeafPatch& lp = in_.leaves[l];
-            s.buf.insert(s.buf.end(), in_.normals_in_order.begin() + lp.begin,
-                         in_.normals_in_order.begin() + lp.end);
+            const auto g = group_normals_of(l);
+            s.buf.insert(s.buf.end(), g.begin(), g.end());
           }
         ball = s.solver.solve(s.buf, s.first);
         break;
@@ -407,6 +448,20 @@ class Merger {
     ev.phi = phi_size * phi_nc * phi_b * phi_reg;
     ev.ok = true;
     return ev;
+  }
+
+  static void insert_sorted(std::vector<uint32_t>& v, uint32_t x) {
+    const auto it = std::lower_bound(v.begin(), v.end(), x);
+    if (it == v.end() || *it != x) v.insert(it, x);
+  }
+  bool is_dead(uint32_t a, uint32_t b) const {
+    return std::binary_search(dead_[a].begin(), dead_[a].end(), b);
+  }
+  // Both directions: dead_[p] holds the patches known infeasible with p (always neighbours of
+  // p, as neighbour sets only grow by merges), sorted.
+  void mark_dead(uint32_t a, uint32_t b) {
+    insert_sorted(dead_[a], b);
+    insert_sorted(dead_[b], a);
   }
 
   static void replace_sorted(std::vector<uint32_t>& v, uint32_t from, uint32_t to) {
@@ -457,6 +512,19 @@ class Merger {
     nb_[i].swap(merged);
     std::vector<uint32_t>().swap(nb_[j]);
 
+    // Known-infeasible sets: D(i) <- D(i) u D(j) \ {i, j}; patches infeasible with j are
+    // infeasible with i u j.
+    merged.clear();
+    std::set_union(dead_[i].begin(), dead_[i].end(), dead_[j].begin(), dead_[j].end(),
+                   std::back_inserter(merged));
+    merged.erase(std::remove_if(merged.begin(), merged.end(),
+                                [&](uint32_t k) { return k == i || k == j; }),
+                 merged.end());
+    for (uint32_t k : dead_[j])
+      if (k != i) replace_sorted(dead_[k], j, i);
+    dead_[i].swap(merged);
+    std::vector<uint32_t>().swap(dead_[j]);
+
     PatchState& A = st_[i];
     PatchState& B = st_[j];
     A.count += B.count;
@@ -476,6 +544,7 @@ class Merger {
   bool restrict_ = false;  // phase 1: edges between blocks are invisible
   std::vector<PatchState> st_;
   std::vector<std::vector<uint32_t>> leaves_, nb_;
+  std::vector<std::vector<uint32_t>> dead_;  // per patch: patches known infeasible with it
   std::vector<uint32_t> leaf_patch_, outside_, sole_, block_;
   std::vector<Eigen::Vector3d> leaf_centre_;  // per leaf: ball of its normals (centre,
   std::vector<double> leaf_radius_;           // radius bound)

@@ -8,6 +8,7 @@
 #include <chrono>
 #include <ctime>
 #include <cstring>
+#include <random>
 #include <set>
 
 #include "layout/samplers.hpp"
@@ -22,10 +23,21 @@ namespace {
 Eigen::Vector3d pos(const Point& q) { return {q.p[0], q.p[1], q.p[2]}; }
 Eigen::Vector3d nrm(const Point& q) { return Eigen::Vector3d(q.n[0], q.n[1], q.n[2]).normalized(); }
 
-void check_layout(const PatchLayout& L, std::span<const Point> pts, const LayoutParams& p) {
+// Largest angle (radians) by which a point's own normal lies outside its patch's cone, over the
+// last check_layout call: the cone bounds the group normals (means of <= normal_group_points
+// adjacent normals) exactly, the raw normals only up to their spread inside a group.
+double g_raw_excess = 0;
+
+// Conditions of every layout. `raw_slack`: how far (radians) a raw normal may lie outside the
+// cone (exact normals of smooth surfaces: none); below pi/2 the raw normals must also all lie
+// within 90 degrees of the axis (a height field). Noisy normals pass pi/2: only the group
+// normals are bounded then, and the true surface is checked separately.
+void check_layout(const PatchLayout& L, std::span<const Point> pts, const LayoutParams& p,
+                  double raw_slack = 1e-6) {
   const size_t n = pts.size();
   ASSERT_EQ(L.home_patch.size(), n);
   std::vector<int> seen(n, 0);
+  g_raw_excess = 0;
   for (uint32_t pid = 0; pid < L.patches.size(); ++pid) {
     const Patch& P = L.patches[pid];
     ASSERT_FALSE(P.points.empty());
@@ -38,12 +50,25 @@ void check_layout(const PatchLayout& L, std::span<const Point> pts, const Layout
       ASSERT_LE(P.box.diagonal(), p.max_patch_extent + 1e-12);
     }
     ASSERT_LE(P.cone.aperture(), p.max_aperture + 1e-9);
-    // The cone holds every normal (checked directly, not through the miniball).
+    // The cone holds every group normal of the patch's leaves (checked directly, not through
+    // the miniball).
+    for (uint32_t l : P.leaves) {
+      ASSERT_EQ(L.leaves[l].patch, pid);
+      for (uint32_t g = L.leaves[l].group_begin; g < L.leaves[l].group_end; ++g)
+        ASSERT_LE(std::acos(std::clamp(P.cone.axis.dot(L.group_normals[g]), -1.0, 1.0)),
+                  P.cone.half_angle + 1e-9);
+    }
+    // Raw normals: within the slack outside the cone, and always on the cone's side of the
+    // base plane (the patch is a height field over it).
     for (uint32_t i : P.points) {
       ASSERT_EQ(L.home_patch[i], pid);
       ++seen[i];
-      ASSERT_LE(std::acos(std::clamp(P.cone.axis.dot(nrm(pts[i])), -1.0, 1.0)),
-                P.cone.half_angle + 1e-9);
+      const double a = std::acos(std::clamp(P.cone.axis.dot(nrm(pts[i])), -1.0, 1.0));
+      g_raw_excess = std::max(g_raw_excess, a - P.cone.half_angle);
+      ASSERT_LE(a, P.cone.half_angle + raw_slack + 1e-9) << "point " << i;
+      if (raw_slack < M_PI / 2) {
+        ASSERT_LT(a, M_PI / 2) << "point " << i;
+      }
     }
     for (uint32_t q : P.neighbours) {
       ASSERT_NE(q, pid);
@@ -55,7 +80,15 @@ void check_layout(const PatchLayout& L, std::span<const Point> pts, const Layout
     }
   }
   for (size_t i = 0; i < n; ++i) ASSERT_EQ(seen[i], 1) << "point " << i;
+  std::printf("  raw normals at most %.2f degrees outside their patch cone\n",
+              g_raw_excess * 180 / M_PI);
 }
+
+// sample_flat_and_bumpy has a crease of up to 63 degrees along x = 0 and bumps of curvature up
+// to 50, sampled at 1-1.4 spacings of 0.01-0.014: groups of 16-32 points next to the crease
+// can pass the trend test and be averaged (see docs/layout.md, "Limits"). Measured: 56-61
+// degrees outside the cone at 20k points, 15 at 40k; the height-field bound (< 90) holds.
+constexpr double kBumpySlack = 65 * M_PI / 180;
 
 bool same_layout(const PatchLayout& a, const PatchLayout& b) {
   if (a.patches.size() != b.patches.size() || a.home_patch != b.home_patch ||
@@ -150,11 +183,11 @@ TEST(Layout, CapsAreRespected) {
   p.max_patch_points = 600;
   p.max_aperture = M_PI / 3;
   PatchLayout L = build_layout(pts, p);
-  check_layout(L, pts, p);
+  check_layout(L, pts, p, kBumpySlack);
   LayoutParams q;
   q.max_patch_extent = 0.3;
   L = build_layout(pts, q);
-  check_layout(L, pts, q);
+  check_layout(L, pts, q, kBumpySlack);
 }
 
 TEST(Layout, HighCurvatureSplitsLeavesBelowLeafMax) {
@@ -231,7 +264,7 @@ TEST(Layout, FlatRegionsGetLargerPatches) {
   const auto pts = samplers::sample_flat_and_bumpy(40000, 10);
   LayoutParams p;
   const PatchLayout L = build_layout(pts, p);
-  check_layout(L, pts, p);
+  check_layout(L, pts, p, kBumpySlack);
   // Assign each patch to the region holding the majority of its points.
   double flat_pts = 0, flat_n = 0, bump_pts = 0, bump_n = 0;
   for (const Patch& P : L.patches) {
@@ -276,6 +309,15 @@ TEST(Layout, BadParametersAndInputs) {
   p = LayoutParams{};
   p.max_patch_points = 10;
   EXPECT_THROW(build_layout(pts, p), UsageError);
+  p = LayoutParams{};
+  p.normal_group_points = 0;
+  EXPECT_THROW(build_layout(pts, p), UsageError);
+  p = LayoutParams{};
+  p.min_group_resultant = 0;
+  EXPECT_THROW(build_layout(pts, p), UsageError);
+  p = LayoutParams{};
+  p.group_coherence = 0;
+  EXPECT_THROW(build_layout(pts, p), UsageError);
   auto bad = pts;
   bad[17].n[0] = bad[17].n[1] = bad[17].n[2] = 0;
   EXPECT_THROW(build_layout(bad, LayoutParams{}), Error);
@@ -283,6 +325,136 @@ TEST(Layout, BadParametersAndInputs) {
   const PatchLayout one = build_layout(std::span<const Point>(pts.data(), 1), LayoutParams{});
   ASSERT_EQ(one.patches.size(), 1u);
   EXPECT_EQ(one.home_patch[0], 0u);
+}
+
+namespace {
+
+// Normals turned by a seeded random angle (Rayleigh, RMS `rms` radians, below 90 degrees like
+// estimated normals whose signs were fixed) in a uniformly random direction.
+std::vector<Point> perturb_normals(std::vector<Point> pts, double rms, uint64_t seed) {
+  std::mt19937_64 rng(seed);
+  std::normal_distribution<double> g(0.0, rms / std::sqrt(2.0));
+  for (Point& q : pts) {
+    const Eigen::Vector3d n = nrm(q);
+    const Eigen::Vector3d t1 = n.unitOrthogonal(), t2 = n.cross(t1);
+    Eigen::Vector3d d;
+    double a;
+    do {
+      d = g(rng) * t1 + g(rng) * t2;
+      a = d.norm();
+    } while (!(a < M_PI / 2 - 1e-3));
+    const Eigen::Vector3d m = a > 0 ? Eigen::Vector3d(std::cos(a) * n + std::sin(a) * d / a) : n;
+    for (int c = 0; c < 3; ++c) q.n[c] = float(m[c]);
+  }
+  return pts;
+}
+
+// Largest angle between a patch's axis and the exact normals of its points, minus the
+// patch's half-angle (how far the true surface leaves the cone), and the largest angle itself.
+std::pair<double, double> true_normal_excess(const PatchLayout& L, std::span<const Point> exact) {
+  double excess = 0, worst = 0;
+  for (const Patch& P : L.patches)
+    for (uint32_t i : P.points) {
+      const double a = std::acos(std::clamp(P.cone.axis.dot(nrm(exact[i])), -1.0, 1.0));
+      excess = std::max(excess, a - P.cone.half_angle);
+      worst = std::max(worst, a);
+    }
+  return {excess, worst};
+}
+
+}  // namespace
+
+// The brief's property: with normals 30 degrees RMS off, the layout keeps about the patch count
+// of exact normals (raw-normal cones fragment it), every patch stays a height field of the
+// true surface, and the layout still does not depend on the thread count.
+TEST(Layout, NoisyNormalsKeepThePatchCountAndHeightFields) {
+  const auto exact = samplers::sample_torus(120000, 1.0, 0.35, 41);
+  const auto noisy = perturb_normals(exact, 30 * M_PI / 180, 42);
+  LayoutParams p;
+  const PatchLayout E = build_layout(exact, p);
+  PatchLayout N, N2;
+  tbb::task_arena(1).execute([&] { N = build_layout(noisy, p); });
+  tbb::task_arena(2).execute([&] { N2 = build_layout(noisy, p); });
+  EXPECT_TRUE(same_layout(N, N2));
+  LayoutParams raw = p;
+  raw.normal_group_points = 1;  // the cone of every raw normal
+  const PatchLayout R = build_layout(noisy, raw);
+  check_layout(E, exact, p);
+  check_layout(N, noisy, p, M_PI / 2);  // raw noisy normals: only the cone of the groups holds
+  const auto [excess, worst] = true_normal_excess(N, exact);
+  std::printf("torus 120k: exact normals %zu patches; 30 deg noise: %zu patches (%llu groups "
+              "for 120000 points), raw-normal cones %zu patches; true normals at most %.1f deg "
+              "from the axis, %.1f outside the cone\n",
+              E.patches.size(), N.patches.size(), (unsigned long long)N.stats.normal_groups,
+              R.patches.size(), worst * 180 / M_PI, excess * 180 / M_PI);
+  EXPECT_LE(double(N.patches.size()), 1.5 * double(E.patches.size()));
+  EXPECT_GE(double(R.patches.size()), 5.0 * double(E.patches.size()));
+  EXPECT_LT(worst, M_PI / 2 - 10 * M_PI / 180);  // a height field with margin
+  EXPECT_LT(excess, 20 * M_PI / 180);
+}
+
+// On clean smooth surfaces the trend test splits every group: the group normals are the raw
+// normals and the cone is exactly the old one (check_layout's default slack is 1e-6 rad).
+TEST(Layout, ExactNormalsOfSmoothSurfacesAreNotAveraged) {
+  for (int surface = 0; surface < 2; ++surface) {
+    const auto pts = surface == 0 ? samplers::sample_sphere(30000, 1.0, 51)
+                                  : samplers::sample_torus(60000, 1.0, 0.3, 52);
+    const PatchLayout L = build_layout(pts, LayoutParams{});
+    check_layout(L, pts, LayoutParams{});
+    EXPECT_EQ(L.stats.normal_groups, pts.size()) << "surface " << surface;
+    LayoutParams raw;
+    raw.normal_group_points = 1;
+    EXPECT_EQ(build_layout(pts, raw).patches.size(), L.patches.size()) << "surface " << surface;
+  }
+}
+
+// Two sheets 0.2 spacings apart with opposite normals (a thin plate): a group holding both has
+// a mean of almost zero length, which is no orientation; the resultant guard keeps them apart.
+TEST(Layout, OpposedSheetsAreNeverAveraged) {
+  auto f = [](double, double) { return 0.0; };
+  auto top = samplers::sample_height(3000, 0, 1, 0, 1, f, f, f, 61);
+  const auto bottom = samplers::sample_height(3000, 0, 1, 0, 1, f, f, f, 62);
+  const double gap = 0.2 / std::sqrt(6000.0);
+  for (Point q : bottom) {
+    q.p[2] = -gap;
+    q.n[2] = -1;
+    top.push_back(q);
+  }
+  const PatchLayout L = build_layout(top, LayoutParams{});
+  check_layout(L, top, LayoutParams{});
+  for (const Patch& P : L.patches) {
+    size_t up = 0;
+    for (uint32_t i : P.points) up += top[i].n[2] > 0;
+    EXPECT_TRUE(up == 0 || up == P.points.size());
+  }
+  std::printf("two sheets of 3000: %zu patches\n", L.patches.size());
+}
+
+// group_normals depends on the set of ids, not their order, and g = 1 gives the raw normals.
+TEST(Layout, GroupNormalsIgnoreIdOrder) {
+  const auto pts = perturb_normals(samplers::sample_torus(2000, 1.0, 0.35, 71), 0.5, 72);
+  std::vector<Eigen::Vector3d> n(pts.size());
+  for (size_t i = 0; i < pts.size(); ++i) n[i] = nrm(pts[i]);
+  std::vector<uint32_t> ids(pts.size());
+  for (uint32_t i = 0; i < ids.size(); ++i) ids[i] = i;
+  // A compact subset (a slab), once in order and once shuffled.
+  std::vector<uint32_t> slab;
+  for (uint32_t i : ids)
+    if (pts[i].p[0] > 0.9) slab.push_back(i);
+  ASSERT_GT(slab.size(), 64u);
+  std::vector<Eigen::Vector3d> a, b, c;
+  LayoutParams p;
+  group_normals(slab, pts, n, p, a);
+  std::mt19937_64 rng(73);
+  std::shuffle(slab.begin(), slab.end(), rng);
+  group_normals(slab, pts, n, p, b);
+  ASSERT_EQ(a.size(), b.size());
+  EXPECT_LT(a.size(), slab.size());  // noisy: some groups averaged
+  for (size_t k = 0; k < a.size(); ++k) EXPECT_EQ(std::memcmp(&a[k], &b[k], sizeof(a[k])), 0);
+  p.normal_group_points = 1;
+  group_normals(slab, pts, n, p, c);
+  ASSERT_EQ(c.size(), slab.size());
+  for (size_t k = 0; k < c.size(); ++k) EXPECT_EQ(c[k], n[slab[k]]);
 }
 
 // Timing on large inputs: run with --gtest_also_run_disabled_tests.
