@@ -5,7 +5,7 @@
 #include <tbb/parallel_for.h>
 
 #include <Eigen/Cholesky>
-#include <Eigen/Eigenvalues>
+#include <Eigen/Geometry>
 #include <algorithm>
 #include <chrono>
 #include <string>
@@ -129,6 +129,8 @@ constexpr uint32_t kMinAveraged = 8;
 // Ratio of the mean to the median squared deviation above which a group's scatter counts as
 // concentrated in a few normals (noise: ~1.4; heavy-tailed estimated normals: up to ~3).
 constexpr double kConcentrated = 6;
+// Normals of a group all within this angle of their mean (3 degrees) are kept raw untested.
+const double kCosAgree = std::cos(3 * M_PI / 180);
 
 bool group_normals(std::span<const uint32_t> ids, std::span<const Point> points,
                    std::span<const Eigen::Vector3d> unit_normals, const LayoutParams& params,
@@ -190,15 +192,23 @@ bool group_normals(std::span<const uint32_t> ids, std::span<const Point> points,
     }
     xc /= double(m);
     const Eigen::Vector3d nm = sum / double(m);
-    Eigen::Matrix3d cxx = Eigen::Matrix3d::Zero();
-    for (uint32_t k = b; k < e; ++k) {
-      const Eigen::Vector3d dx = position(s.ids[k]) - xc;
-      cxx += dx * dx.transpose();
+    // Normals that agree within kAgree need no averaging and no test: they stay raw (exact).
+    // On clean surfaces this is most groups, and it saves the fit.
+    {
+      const double len = sum.norm();
+      double min_dot = 1;
+      for (uint32_t k = b; k < e && len > 0; ++k)
+        min_dot = std::min(min_dot, unit_normals[s.ids[k]].dot(sum) / len);
+      if (len > 0 && min_dot >= kCosAgree) {
+        for (uint32_t k = b; k < e; ++k) out.push_back(unit_normals[s.ids[k]]);
+        continue;
+      }
     }
-    Eigen::SelfAdjointEigenSolver<Eigen::Matrix3d> es;
-    es.computeDirect(cxx);
-    // The two largest principal directions span the group's plane (eigenvalues ascending).
-    const Eigen::Vector3d eu = es.eigenvectors().col(2), ev = es.eigenvectors().col(1);
+    // In-plane coordinates: any orthonormal pair across the mean normal (the group's normals
+    // agree closely enough for their mean to be the plane's normal, or a test below fails).
+    const Eigen::Vector3d axis_w = nm.squaredNorm() > 1e-24 ? nm.normalized()
+                                                            : Eigen::Vector3d::UnitZ();
+    const Eigen::Vector3d eu = axis_w.unitOrthogonal(), ev = axis_w.cross(eu);
     const int p = m >= 12 ? 5 : 2;
     using Vec5 = Eigen::Matrix<double, 5, 1>;
     Eigen::Matrix<double, 5, 5> ata = Eigen::Matrix<double, 5, 5>::Zero();
@@ -223,9 +233,8 @@ bool group_normals(std::span<const uint32_t> ids, std::span<const Point> points,
     }
     const double explained = std::clamp(
         p == 5 ? explained_variance<5>(ata, aty) : explained_variance<2>(ata, aty), 0.0, total);
-    const double residual = total - explained;
-    if (explained * double(int(m) - 1 - p) > p * params.group_coherence * residual &&
-        explained > 0) {
+    if (explained > 0 &&
+        explained * double(int(m) - 1 - p) > p * params.group_coherence * (total - explained)) {
       const uint32_t mid = split(b, e);
       s.stack.emplace_back(mid, e);
       s.stack.emplace_back(b, mid);
