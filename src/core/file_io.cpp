@@ -11,6 +11,7 @@
 #include <cstdlib>
 #include <cstring>
 #include <filesystem>
+#include <map>
 #include <mutex>
 
 #define XXH_STATIC_LINKING_ONLY  // XXH64_state_t's definition, to keep it inside StreamingHash
@@ -83,6 +84,581 @@ int fault_check(Op op) {
   if (s.nth[k] != 0 && (n == s.nth[k] || (s.persistent[k] && n > s.nth[k]))) return s.err[k];
   return 0;
 }
+
+// ---- simulated power loss --------------------------------------------------------------------
+// The model's state lives behind one mutex and is touched only while armed; unarmed, every
+// wrapper tests g_power_armed once and goes on.
+std::atomic<bool> g_power_armed{false};
+
+inline bool power_armed() { return g_power_armed.load(std::memory_order_relaxed); }
+
+enum class PKind { Write, Fsync, Truncate, DirSync, Create, Mkdir, Rename, Unlink };
+constexpr int kPKinds = 8;
+const char* const kPKindNames[kPKinds] = {"write",  "fsync", "truncate", "fsync-dir",
+                                          "create", "mkdir", "rename",   "unlink"};
+
+// What the model knows of one file (by normalised absolute path; moved along with renames).
+struct PlFile {
+  dev_t dev = 0;
+  ino_t ino = 0;
+  uint64_t durable_size = 0;  // length at the last fsync (or when first seen)
+  // Bytes of [0, durable_size) overwritten or cut off since the last fsync, as they were just
+  // before; restored newest first, so the oldest copy (the durable bytes) wins.
+  std::vector<std::pair<uint64_t, std::string>> undo;
+  // The last operation on the file was this un-fsynced write (the tear candidate).
+  bool has_last = false;
+  uint64_t last_off = 0, last_len = 0, last_old_size = 0;
+  std::string last_old;  // what [last_off, min(last_off + last_len, last_old_size)) held before
+  uint64_t unsynced_writes = 0;
+};
+
+// A directory operation not yet made durable by an fsync of its directory (both directories
+// for a rename).
+struct PlDirOp {
+  PKind kind = PKind::Create;
+  std::string from, to;              // `to` for Create/Mkdir/Unlink is the path itself
+  std::string from_dir, to_dir;      // pending until each is fsynced
+  bool from_synced = true, to_synced = false;
+  std::optional<std::string> saved;  // durable content of a replaced or unlinked file
+};
+
+struct PowerState {
+  std::mutex mutex;
+  PowerLossSpec spec;
+  std::string count_file;  // Count mode from the environment: written at exit
+  bool tracking = false;   // not Count mode
+  uint64_t ops = 0;
+  std::array<uint64_t, kPKinds> by_kind{};
+  std::map<std::string, PlFile> files;
+  std::vector<PlDirOp> pending;
+  uint64_t saved_bytes = 0;     // memory held by copies (bounded: kSaveLimit)
+  uint64_t unmodelled = 0;      // copies skipped because of the bound
+  std::string last_description;
+};
+
+constexpr uint64_t kSaveLimit = uint64_t(512) << 20;
+
+PowerState& power() {
+  static PowerState s;
+  return s;
+}
+
+std::string norm_path(const std::string& p) {
+  std::error_code ec;
+  std::filesystem::path a = std::filesystem::absolute(p.empty() ? "." : p, ec);
+  if (ec) a = p;
+  std::string s = a.lexically_normal().string();
+  while (s.size() > 1 && s.back() == '/') s.pop_back();
+  return s;
+}
+
+std::string parent_of(const std::string& norm) {
+  const size_t slash = norm.rfind('/');
+  if (slash == std::string::npos) return ".";
+  if (slash == 0) return "/";
+  return norm.substr(0, slash);
+}
+
+// Reads [off, off + n) of a file, through `fd` if it is readable, else by opening `path`.
+// Short at end of file. Used only while armed.
+std::string pl_read(int fd, const std::string& path, uint64_t off, uint64_t n) {
+  std::string out(static_cast<size_t>(n), '\0');
+  int rfd = fd;
+  bool own = false;
+  if (rfd >= 0) {
+    const int fl = ::fcntl(rfd, F_GETFL);
+    if (fl < 0 || (fl & O_ACCMODE) == O_WRONLY) rfd = -1;
+  }
+  if (rfd < 0) {
+    rfd = ::open(path.c_str(), O_RDONLY | O_CLOEXEC);
+    own = true;
+    if (rfd < 0) return std::string();
+  }
+  size_t got = 0;
+  while (got < n) {
+    const ssize_t r = ::pread(rfd, out.data() + got, n - got, static_cast<off_t>(off + got));
+    if (r < 0 && errno == EINTR) continue;
+    if (r <= 0) break;
+    got += static_cast<size_t>(r);
+  }
+  if (own) ::close(rfd);
+  out.resize(got);
+  return out;
+}
+
+bool pl_stat(int fd, const std::string& path, struct stat& st) {
+  if (fd >= 0) return ::fstat(fd, &st) == 0;
+  return ::stat(path.c_str(), &st) == 0;
+}
+
+// The model's record of `norm`, created on first sight: whatever the file holds then counts
+// as durable. A record whose inode is not the file's any more (the file was removed and made
+// again by code that bypasses this interface) starts over the same way.
+PlFile* pl_file(PowerState& s, int fd, const std::string& norm) {
+  struct stat st{};
+  if (!pl_stat(fd, norm, st) || !S_ISREG(st.st_mode)) return nullptr;
+  auto it = s.files.find(norm);
+  if (it != s.files.end() && it->second.dev == st.st_dev && it->second.ino == st.st_ino)
+    return &it->second;
+  PlFile f;
+  f.dev = st.st_dev;
+  f.ino = st.st_ino;
+  f.durable_size = static_cast<uint64_t>(st.st_size);
+  return &(s.files[norm] = std::move(f));
+}
+
+void pl_save_undo(PowerState& s, PlFile& f, int fd, const std::string& norm, uint64_t off,
+                  uint64_t end) {
+  end = std::min(end, f.durable_size);
+  if (off >= end) return;
+  if (s.saved_bytes + (end - off) > kSaveLimit) {
+    ++s.unmodelled;
+    return;
+  }
+  std::string old = pl_read(fd, norm, off, end - off);
+  s.saved_bytes += old.size();
+  f.undo.emplace_back(off, std::move(old));
+}
+
+// The bytes the file at `norm` would hold after the loss (its durable content); nullopt if it
+// cannot be read or is beyond the bound.
+std::optional<std::string> pl_durable_content(PowerState& s, const std::string& norm) {
+  struct stat st{};
+  if (::stat(norm.c_str(), &st) != 0 || !S_ISREG(st.st_mode)) return std::nullopt;
+  if (s.saved_bytes + uint64_t(st.st_size) > kSaveLimit) {
+    ++s.unmodelled;
+    return std::nullopt;
+  }
+  std::string bytes = pl_read(-1, norm, 0, static_cast<uint64_t>(st.st_size));
+  auto it = s.files.find(norm);
+  if (it != s.files.end() && it->second.dev == st.st_dev && it->second.ino == st.st_ino) {
+    const PlFile& f = it->second;
+    bytes.resize(static_cast<size_t>(f.durable_size), '\0');
+    for (auto u = f.undo.rbegin(); u != f.undo.rend(); ++u)
+      bytes.replace(static_cast<size_t>(u->first), u->second.size(), u->second);
+  }
+  s.saved_bytes += bytes.size();
+  return bytes;
+}
+
+uint64_t splitmix64(uint64_t& x) {
+  uint64_t z = (x += 0x9E3779B97F4A7C15ull);
+  z = (z ^ (z >> 30)) * 0xBF58476D1CE4E5B9ull;
+  z = (z ^ (z >> 27)) * 0x94D049BB133111EBull;
+  return z ^ (z >> 31);
+}
+
+bool pl_write_file(const std::string& path, const std::string& bytes) {
+  const int fd = ::open(path.c_str(), O_WRONLY | O_CREAT | O_TRUNC | O_CLOEXEC, 0644);
+  if (fd < 0) return false;
+  size_t done = 0;
+  while (done < bytes.size()) {
+    const ssize_t w = ::write(fd, bytes.data() + done, bytes.size() - done);
+    if (w < 0 && errno == EINTR) continue;
+    if (w <= 0) break;
+    done += static_cast<size_t>(w);
+  }
+  ::close(fd);
+  return done == bytes.size();
+}
+
+// Applies the loss to the disk; returns its description. Called with the lock held.
+std::string pl_apply(PowerState& s) {
+  const PowerLossMode mode =
+      s.spec.mode == PowerLossMode::Count ? PowerLossMode::Drop : s.spec.mode;
+  uint64_t rng = s.spec.seed * 0x2545F4914F6CDD1Dull + 1;
+  // The file to tear: among those whose last operation is an un-fsynced write still on disk.
+  std::string torn;
+  uint64_t cut = 0;
+  if (mode == PowerLossMode::Tear) {
+    std::vector<const std::string*> candidates;
+    for (const auto& [p, f] : s.files) {
+      struct stat st{};
+      if (f.has_last && ::stat(p.c_str(), &st) == 0 && st.st_ino == f.ino) candidates.push_back(&p);
+    }
+    if (!candidates.empty()) {
+      torn = *candidates[splitmix64(rng) % candidates.size()];
+      const PlFile& f = s.files[torn];
+      // A sector is written whole or not at all: cut at the start of the write, at a 512-byte
+      // boundary inside it, or keep it whole.
+      std::vector<uint64_t> cuts = {f.last_off};
+      for (uint64_t b = (f.last_off / 512 + 1) * 512; b < f.last_off + f.last_len; b += 512)
+        cuts.push_back(b);
+      cuts.push_back(f.last_off + f.last_len);
+      cut = cuts[splitmix64(rng) % cuts.size()];
+    }
+  }
+  uint64_t lost_bytes = 0, files_hit = 0;
+  for (auto& [p, f] : s.files) {
+    struct stat st{};
+    if (::stat(p.c_str(), &st) != 0 || st.st_ino != f.ino || st.st_dev != f.dev) continue;
+    const uint64_t size = static_cast<uint64_t>(st.st_size);
+    if (p == torn) {
+      // Everything but the last write stays; the last write loses [cut, end).
+      const uint64_t end = f.last_off + f.last_len;
+      const int fd = ::open(p.c_str(), O_WRONLY | O_CLOEXEC);
+      if (fd < 0) continue;
+      const uint64_t old_end = std::min(end, f.last_old_size);
+      if (cut < old_end) {
+        const uint64_t from = cut - f.last_off;
+        [[maybe_unused]] ssize_t w =
+            ::pwrite(fd, f.last_old.data() + from, static_cast<size_t>(old_end - cut),
+                     static_cast<off_t>(cut));
+      }
+      if (end > f.last_old_size) {
+        const uint64_t keep = std::max(cut, f.last_old_size);
+        [[maybe_unused]] int rc = ::ftruncate(fd, static_cast<off_t>(keep));
+      }
+      ::close(fd);
+      lost_bytes += end - cut;
+      ++files_hit;
+      continue;
+    }
+    if (f.undo.empty() && size == f.durable_size) continue;
+    const int fd = ::open(p.c_str(), O_WRONLY | O_CLOEXEC);
+    if (fd < 0) continue;
+    lost_bytes += size > f.durable_size ? size - f.durable_size : 0;
+    [[maybe_unused]] int rc = ::ftruncate(fd, static_cast<off_t>(f.durable_size));
+    for (auto u = f.undo.rbegin(); u != f.undo.rend(); ++u) {
+      [[maybe_unused]] ssize_t w =
+          ::pwrite(fd, u->second.data(), u->second.size(), static_cast<off_t>(u->first));
+      lost_bytes += u->second.size();
+    }
+    ::close(fd);
+    ++files_hit;
+  }
+  std::array<uint64_t, kPKinds> undone{};
+  uint64_t skipped = 0;
+  if (mode == PowerLossMode::Unrename) {
+    std::error_code ec;
+    for (auto op = s.pending.rbegin(); op != s.pending.rend(); ++op) {
+      bool ok = false;
+      switch (op->kind) {
+        case PKind::Create:
+          ok = ::unlink(op->to.c_str()) == 0;
+          break;
+        case PKind::Mkdir:
+          ok = std::filesystem::remove_all(op->to, ec) != static_cast<std::uintmax_t>(-1) && !ec;
+          break;
+        case PKind::Rename:
+          ok = ::rename(op->to.c_str(), op->from.c_str()) == 0;
+          if (ok && op->saved) ok = pl_write_file(op->to, *op->saved);
+          break;
+        case PKind::Unlink:
+          ok = op->saved && pl_write_file(op->to, *op->saved);
+          break;
+        default:
+          break;
+      }
+      if (ok)
+        ++undone[static_cast<int>(op->kind)];
+      else
+        ++skipped;
+    }
+  }
+  std::string d = std::string(mode == PowerLossMode::Drop   ? "drop"
+                              : mode == PowerLossMode::Tear ? "tear"
+                                                            : "unrename") +
+                  ": " + std::to_string(lost_bytes) + " un-fsynced bytes lost in " +
+                  std::to_string(files_hit) + " file(s)";
+  if (mode == PowerLossMode::Tear) {
+    if (torn.empty())
+      d += "; nothing to tear";
+    else
+      d += "; tore '" + torn + "' at byte " + std::to_string(cut) + " of its last write [" +
+           std::to_string(s.files[torn].last_off) + ", " +
+           std::to_string(s.files[torn].last_off + s.files[torn].last_len) + ")";
+  }
+  if (mode == PowerLossMode::Unrename) {
+    d += "; undid";
+    for (int k : {4, 5, 6, 7})
+      d += " " + std::to_string(undone[k]) + " " + kPKindNames[k];
+    d += " (" + std::to_string(skipped) + " could not be undone)";
+  }
+  if (s.unmodelled) d += "; " + std::to_string(s.unmodelled) + " copies skipped (size bound)";
+  return d;
+}
+
+void pl_reset_locked(PowerState& s) {
+  s.ops = 0;
+  s.by_kind = {};
+  s.files.clear();
+  s.pending.clear();
+  s.saved_bytes = 0;
+  s.unmodelled = 0;
+}
+
+// Counts one mutating operation; at the chosen one, loses power before it runs. Returns false
+// in count mode (nothing to track). Called with the lock held.
+bool pl_count(PowerState& s, PKind kind, const std::string& path) {
+  ++s.ops;
+  ++s.by_kind[static_cast<int>(kind)];
+  if (s.spec.at_op != 0 && s.ops == s.spec.at_op) {
+    std::string d = "simulated power loss before I/O operation " + std::to_string(s.ops) + " (" +
+                    kPKindNames[static_cast<int>(kind)] + " '" + path + "'): " + pl_apply(s);
+    if (s.spec.exit) {
+      d = "specstream: " + d + "\n";
+      [[maybe_unused]] ssize_t w = ::write(2, d.data(), d.size());
+      ::_exit(137);
+    }
+    s.last_description = d;
+    pl_reset_locked(s);
+    s.tracking = false;
+    g_power_armed.store(false, std::memory_order_relaxed);
+    return false;
+  }
+  return s.tracking;
+}
+
+void pl_write_counts() {
+  PowerState& s = power();
+  std::lock_guard lock(s.mutex);
+  if (s.count_file.empty()) return;
+  std::string text = "ops " + std::to_string(s.ops) + "\n";
+  for (int k = 0; k < kPKinds; ++k)
+    text += std::string(kPKindNames[k]) + " " + std::to_string(s.by_kind[k]) + "\n";
+  pl_write_file(s.count_file, text);
+}
+
+bool pl_load_env() {
+  const char* spec = std::getenv("SPECSTREAM_POWER_LOSS");
+  if (!spec || !*spec) return false;
+  const std::string text(spec);
+  PowerState& s = power();
+  if (text.rfind("count:", 0) == 0) {
+    s.count_file = text.substr(6);
+    s.spec = PowerLossSpec{};
+    s.spec.mode = PowerLossMode::Count;
+    s.tracking = false;
+    std::atexit(pl_write_counts);
+  } else {
+    const size_t a = text.find(':'), b = a == std::string::npos ? a : text.find(':', a + 1);
+    if (b == std::string::npos) return false;
+    const std::string mode = text.substr(a + 1, b - a - 1);
+    s.spec.at_op = std::strtoull(text.c_str(), nullptr, 10);
+    s.spec.seed = std::strtoull(text.c_str() + b + 1, nullptr, 10);
+    s.spec.mode = mode == "tear"       ? PowerLossMode::Tear
+                  : mode == "unrename" ? PowerLossMode::Unrename
+                                       : PowerLossMode::Drop;
+    s.tracking = true;
+  }
+  g_power_armed.store(true, std::memory_order_relaxed);
+  return true;
+}
+
+[[maybe_unused]] const bool g_power_env = pl_load_env();
+
+// One mutating operation while armed: holds the model's lock from before the system call
+// until after it (so no other thread's I/O lands between the bookkeeping and the call, nor
+// after a loss), counts it, and updates the model once the call succeeded (done_*()).
+// A failed call (an exception) leaves only harmless traces: copies of bytes it did not touch.
+class PowerOp {
+ public:
+  PowerOp() = default;
+  explicit operator bool() const { return lock_.owns_lock(); }
+
+  void begin_write(int fd, size_t n, std::optional<uint64_t> offset, const std::string& path) {
+    PowerState& s = start();
+    const std::string norm = norm_path(path);
+    if (!pl_count(s, PKind::Write, norm)) return;
+    file_ = pl_file(s, fd, norm);
+    if (!file_) return;
+    struct stat st{};
+    pl_stat(fd, norm, st);
+    const uint64_t size = static_cast<uint64_t>(st.st_size);
+    if (!offset) {
+      const int fl = ::fcntl(fd, F_GETFL);
+      const off_t at = (fl >= 0 && (fl & O_APPEND)) ? -1 : ::lseek(fd, 0, SEEK_CUR);
+      offset = at < 0 ? size : static_cast<uint64_t>(at);
+    }
+    off_ = *offset;
+    len_ = n;
+    old_size_ = size;
+    pl_save_undo(s, *file_, fd, norm, off_, off_ + n);
+    if (off_ < size) old_ = pl_read(fd, norm, off_, std::min<uint64_t>(off_ + n, size) - off_);
+  }
+  void done_write() {
+    if (!file_) return;
+    file_->has_last = true;
+    file_->last_off = off_;
+    file_->last_len = len_;
+    file_->last_old_size = old_size_;
+    file_->last_old = std::move(old_);
+    ++file_->unsynced_writes;
+  }
+
+  void begin_fsync(int fd, const std::string& path) {
+    PowerState& s = start();
+    const std::string norm = norm_path(path);
+    if (!pl_count(s, PKind::Fsync, norm)) return;
+    fd_ = fd;
+    file_ = pl_file(s, fd, norm);
+  }
+  void done_fsync() {
+    if (!file_) return;
+    struct stat st{};
+    if (::fstat(fd_, &st) != 0) return;
+    PowerState& s = power();
+    for (const auto& u : file_->undo) s.saved_bytes -= u.second.size();
+    file_->undo.clear();
+    file_->durable_size = static_cast<uint64_t>(st.st_size);
+    file_->has_last = false;
+    file_->last_old.clear();
+    file_->unsynced_writes = 0;
+  }
+
+  void begin_truncate(int fd, uint64_t size, const std::string& path) {
+    PowerState& s = start();
+    const std::string norm = norm_path(path);
+    if (!pl_count(s, PKind::Truncate, norm)) return;
+    file_ = pl_file(s, fd, norm);
+    if (!file_) return;
+    struct stat st{};
+    pl_stat(fd, norm, st);
+    pl_save_undo(s, *file_, fd, norm, size, static_cast<uint64_t>(st.st_size));
+  }
+  void done_truncate() {
+    if (!file_) return;
+    file_->has_last = false;
+    file_->last_old.clear();
+  }
+
+  void begin_dir_sync(const std::string& dir) {
+    PowerState& s = start();
+    norm_ = norm_path(dir);
+    tracked_ = pl_count(s, PKind::DirSync, norm_);
+  }
+  void done_dir_sync() {
+    if (!tracked_) return;
+    auto& pending = power().pending;
+    for (auto& op : pending) {
+      if (op.from_dir == norm_) op.from_synced = true;
+      if (op.to_dir == norm_) op.to_synced = true;
+    }
+    pending.erase(std::remove_if(pending.begin(), pending.end(),
+                                 [](const PlDirOp& op) { return op.from_synced && op.to_synced; }),
+                  pending.end());
+  }
+
+  // A file about to be created with O_CREAT | O_TRUNC.
+  void begin_create(const std::string& path) {
+    PowerState& s = start();
+    norm_ = norm_path(path);
+    if (!pl_count(s, PKind::Create, norm_)) return;
+    tracked_ = true;
+    struct stat st{};
+    existed_ = ::stat(norm_.c_str(), &st) == 0;
+    if (existed_) {
+      file_ = pl_file(s, -1, norm_);
+      if (file_) pl_save_undo(s, *file_, -1, norm_, 0, file_->durable_size);
+    }
+  }
+  void done_create(int fd) {
+    if (!tracked_) return;
+    PowerState& s = power();
+    if (existed_) {
+      if (file_) {
+        file_->has_last = false;
+        file_->last_old.clear();
+      }
+      return;
+    }
+    struct stat st{};
+    if (::fstat(fd, &st) != 0) return;
+    PlFile f;
+    f.dev = st.st_dev;
+    f.ino = st.st_ino;
+    s.files[norm_] = std::move(f);
+    PlDirOp op;
+    op.kind = PKind::Create;
+    op.to = norm_;
+    op.to_dir = parent_of(norm_);
+    s.pending.push_back(std::move(op));
+  }
+
+  void begin_mkdir(const std::string& norm) {
+    PowerState& s = start();
+    norm_ = norm;
+    tracked_ = pl_count(s, PKind::Mkdir, norm_);
+  }
+  void done_mkdir() {
+    if (!tracked_) return;
+    PlDirOp op;
+    op.kind = PKind::Mkdir;
+    op.to = norm_;
+    op.to_dir = parent_of(norm_);
+    power().pending.push_back(std::move(op));
+  }
+
+  void begin_rename(const std::string& from, const std::string& to) {
+    PowerState& s = start();
+    norm_ = norm_path(from);
+    to_ = norm_path(to);
+    if (!pl_count(s, PKind::Rename, norm_)) return;
+    tracked_ = true;
+    struct stat st{};
+    if (::stat(to_.c_str(), &st) == 0 && S_ISREG(st.st_mode)) saved_ = pl_durable_content(s, to_);
+  }
+  void done_rename() {
+    if (!tracked_) return;
+    PowerState& s = power();
+    // The records move with the file, or with every file under a renamed directory.
+    s.files.erase(to_);
+    std::vector<std::pair<std::string, PlFile>> moved;
+    const std::string prefix = norm_ + "/";
+    for (auto it = s.files.begin(); it != s.files.end();) {
+      if (it->first == norm_ || it->first.rfind(prefix, 0) == 0) {
+        moved.emplace_back(to_ + it->first.substr(norm_.size()), std::move(it->second));
+        it = s.files.erase(it);
+      } else {
+        ++it;
+      }
+    }
+    for (auto& [p, f] : moved) s.files[p] = std::move(f);
+    PlDirOp op;
+    op.kind = PKind::Rename;
+    op.from = norm_;
+    op.to = to_;
+    op.from_dir = parent_of(norm_);
+    op.to_dir = parent_of(to_);
+    op.from_synced = false;
+    op.saved = std::move(saved_);
+    s.pending.push_back(std::move(op));
+  }
+
+  void begin_unlink(const std::string& path) {
+    PowerState& s = start();
+    norm_ = norm_path(path);
+    if (!pl_count(s, PKind::Unlink, norm_)) return;
+    tracked_ = true;
+    saved_ = pl_durable_content(s, norm_);
+  }
+  void done_unlink() {
+    if (!tracked_) return;
+    PowerState& s = power();
+    s.files.erase(norm_);
+    PlDirOp op;
+    op.kind = PKind::Unlink;
+    op.to = norm_;
+    op.to_dir = parent_of(norm_);
+    op.saved = std::move(saved_);
+    s.pending.push_back(std::move(op));
+  }
+
+ private:
+  PowerState& start() {
+    PowerState& s = power();
+    lock_ = std::unique_lock<std::mutex>(s.mutex);
+    return s;
+  }
+  std::unique_lock<std::mutex> lock_;
+  PlFile* file_ = nullptr;
+  int fd_ = -1;
+  uint64_t off_ = 0, len_ = 0, old_size_ = 0;
+  std::string old_, norm_, to_;
+  std::optional<std::string> saved_;
+  bool tracked_ = false, existed_ = false;
+};
 
 class FileSource final : public ByteSource {
  public:
@@ -158,6 +734,49 @@ uint64_t op_count(Op op) {
   return s.counts[static_cast<int>(op)];
 }
 
+void arm_power_loss(const PowerLossSpec& spec) {
+  PowerState& s = power();
+  std::lock_guard lock(s.mutex);
+  pl_reset_locked(s);
+  s.spec = spec;
+  s.count_file.clear();
+  s.tracking = spec.mode != PowerLossMode::Count;
+  s.last_description.clear();
+  g_power_armed.store(true, std::memory_order_relaxed);
+}
+
+void disarm_power_loss() {
+  PowerState& s = power();
+  std::lock_guard lock(s.mutex);
+  pl_reset_locked(s);
+  s.spec = PowerLossSpec{};
+  s.tracking = false;
+  g_power_armed.store(false, std::memory_order_relaxed);
+}
+
+uint64_t power_loss_ops() {
+  PowerState& s = power();
+  std::lock_guard lock(s.mutex);
+  return s.ops;
+}
+
+std::string power_loss_now() {
+  PowerState& s = power();
+  std::lock_guard lock(s.mutex);
+  std::string d = "simulated power loss now: " + pl_apply(s);
+  s.last_description = d;
+  pl_reset_locked(s);
+  s.tracking = false;
+  g_power_armed.store(false, std::memory_order_relaxed);
+  return d;
+}
+
+std::string last_power_loss() {
+  PowerState& s = power();
+  std::lock_guard lock(s.mutex);
+  return s.last_description;
+}
+
 std::string read_file(const std::string& path) {
   const int fd = open_for_read(path);
   std::string out;
@@ -201,6 +820,8 @@ size_t read_some(int fd, void* dst, size_t n, const std::string& path) {
 }
 
 void write_all(int fd, const void* src, size_t n, const std::string& path) {
+  std::optional<PowerOp> pl;
+  if (power_armed()) [[unlikely]] pl.emplace().begin_write(fd, n, std::nullopt, path);
   const char* p = static_cast<const char*>(src);
   while (n > 0) {
     if (int e = fault_check(Op::Write)) throw IoError("write", path, e);
@@ -213,9 +834,12 @@ void write_all(int fd, const void* src, size_t n, const std::string& path) {
     p += w;
     n -= static_cast<size_t>(w);
   }
+  if (pl) pl->done_write();
 }
 
 void pwrite_all(int fd, const void* src, size_t n, uint64_t offset, const std::string& path) {
+  std::optional<PowerOp> pl;
+  if (power_armed()) [[unlikely]] pl.emplace().begin_write(fd, n, offset, path);
   const char* p = static_cast<const char*>(src);
   while (n > 0) {
     if (int e = fault_check(Op::Write)) throw IoError("write", path, e);
@@ -229,6 +853,7 @@ void pwrite_all(int fd, const void* src, size_t n, uint64_t offset, const std::s
     n -= static_cast<size_t>(w);
     offset += static_cast<uint64_t>(w);
   }
+  if (pl) pl->done_write();
 }
 
 void pread_all(int fd, void* dst, size_t n, uint64_t offset, const std::string& path) {
@@ -250,32 +875,44 @@ void pread_all(int fd, void* dst, size_t n, uint64_t offset, const std::string& 
 
 void fsync_fd(int fd, const std::string& path) {
   // fsync errors are final (never retried): the page cache may already have dropped the data.
+  std::optional<PowerOp> pl;
+  if (power_armed()) [[unlikely]] pl.emplace().begin_fsync(fd, path);
   if (int e = fault_check(Op::Fsync)) throw IoError("fsync", path, e);
   if (::fsync(fd) != 0) throw IoError("fsync", path, errno);
+  if (pl) pl->done_fsync();
 }
 
 void truncate_fd(int fd, uint64_t size, const std::string& path) {
+  std::optional<PowerOp> pl;
+  if (power_armed()) [[unlikely]] pl.emplace().begin_truncate(fd, size, path);
   if (int e = fault_check(Op::Truncate)) throw IoError("truncate", path, e);
   int rc;
   do {
     rc = ::ftruncate(fd, static_cast<off_t>(size));
   } while (rc != 0 && errno == EINTR);
   if (rc != 0) throw IoError("truncate", path, errno);
+  if (pl) pl->done_truncate();
 }
 
 void fsync_dir(const std::string& dir) {
+  std::optional<PowerOp> pl;
+  if (power_armed()) [[unlikely]] pl.emplace().begin_dir_sync(dir);
   int fd = ::open(dir.empty() ? "." : dir.c_str(), O_RDONLY | O_DIRECTORY | O_CLOEXEC);
   if (fd < 0) throw IoError("open directory", dir, errno);
   int rc = ::fsync(fd);
   int e = errno;
   ::close(fd);
   if (rc != 0 && e != EINVAL) throw IoError("fsync directory", dir, e);
+  if (pl) pl->done_dir_sync();
 }
 
 void rename_file(const std::string& from, const std::string& to) {
+  std::optional<PowerOp> pl;
+  if (power_armed()) [[unlikely]] pl.emplace().begin_rename(from, to);
   if (int e = fault_check(Op::Rename)) throw IoError("rename to '" + to + "'", from, e);
   if (::rename(from.c_str(), to.c_str()) != 0)
     throw IoError("rename to '" + to + "'", from, errno);
+  if (pl) pl->done_rename();
 }
 
 uint64_t file_size(const std::string& path) {
@@ -285,6 +922,24 @@ uint64_t file_size(const std::string& path) {
 }
 
 void make_dirs(const std::string& dir) {
+  if (power_armed()) [[unlikely]] {
+    // One mkdir at a time, so that each new directory is an operation of the model.
+    std::vector<std::string> missing;
+    for (std::string p = norm_path(dir);; p = parent_of(p)) {
+      struct stat st{};
+      if (::stat(p.c_str(), &st) == 0) break;
+      missing.push_back(p);
+      if (p == "/" || p == ".") break;
+    }
+    for (auto it = missing.rbegin(); it != missing.rend(); ++it) {
+      PowerOp pl;
+      pl.begin_mkdir(*it);
+      if (::mkdir(it->c_str(), 0777) != 0 && errno != EEXIST)
+        throw IoError("create directory", *it, errno);
+      pl.done_mkdir();
+    }
+    return;
+  }
   std::error_code ec;
   std::filesystem::create_directories(dir, ec);
   if (ec) throw IoError("create directory", dir, ec.value());
@@ -318,18 +973,25 @@ std::string hex64(uint64_t v) {
 AtomicFile::AtomicFile(std::string final_path, size_t buffer_bytes, std::string temp_path)
     : final_path_(std::move(final_path)), temp_path_(std::move(temp_path)), buffer_(buffer_bytes) {
   if (temp_path_.empty()) temp_path_ = final_path_ + ".tmp." + std::to_string(::getpid());
+  std::optional<PowerOp> pl;
+  if (power_armed()) [[unlikely]] pl.emplace().begin_create(temp_path_);
   if (int e = fault_check(Op::Open)) throw IoError("create", temp_path_, e);
   // Read-write: a checkpoint after a pwrite() may re-read the file to re-hash it.
   do {
     fd_ = ::open(temp_path_.c_str(), O_RDWR | O_CREAT | O_TRUNC | O_CLOEXEC, 0644);
   } while (fd_ < 0 && errno == EINTR);
   if (fd_ < 0) throw IoError("create", temp_path_, errno);
+  if (pl) pl->done_create(fd_);
   durable_.hash = hash_.digest();
 }
 
 AtomicFile::~AtomicFile() {
   if (fd_ >= 0) ::close(fd_);
-  if (!committed_ && !abandoned_) ::unlink(temp_path_.c_str());
+  if (!committed_ && !abandoned_) {
+    std::optional<PowerOp> pl;
+    if (power_armed()) [[unlikely]] pl.emplace().begin_unlink(temp_path_);
+    if (::unlink(temp_path_.c_str()) == 0 && pl) pl->done_unlink();
+  }
 }
 
 std::unique_ptr<AtomicFile> AtomicFile::reopen(std::string final_path, std::string temp_path,

@@ -51,6 +51,50 @@ void disarm_faults();
 // Number of calls of `op` seen since the last arm/disarm (lets tests enumerate sites).
 uint64_t op_count(Op op);
 
+// ---- simulated power loss (test only) ----------------------------------------------------
+// A SIGKILL loses nothing the kernel already holds; a power failure or kernel crash also loses
+// what the kernel had not made durable. This model records, for every file written through
+// this interface, its durable state (length at its last fsync, and the old bytes of durable
+// regions overwritten or cut off since) and, per directory, the creates / mkdirs / renames /
+// unlinks not followed by an fsync of that directory (strict POSIX: fsync of a file does not
+// make its name durable). At the chosen mutating operation (write, fsync, truncate, directory
+// fsync, create, mkdir, rename, unlink; counted 1, 2, ... in the order they start), before it
+// runs, it applies the loss to the files on disk and ends the process with _exit(137), as a
+// SIGKILL would:
+//   Drop      every un-fsynced write is lost: each file is cut/restored to its durable bytes.
+//   Tear      as Drop, except one file (chosen by the seed among those with an un-fsynced last
+//             write) keeps its un-fsynced writes, its last one cut at a seeded 512-byte
+//             boundary inside it (or kept whole, or lost whole).
+//   Unrename  as Drop, and the directory operations not yet made durable are undone, newest
+//             first: created files and directories vanish, renames go back (a replaced file
+//             returns with its durable bytes), unlinked files return.
+// What existed before the process first touched it counts as durable. Files created or
+// removed by code that bypasses this interface (::open, std::filesystem::remove) are only
+// seen through their writes. Armed from the environment:
+//   SPECSTREAM_POWER_LOSS=<op>:<drop|tear|unrename>:<seed>   lose power at mutating op <op>
+//   SPECSTREAM_POWER_LOSS=count:<file>    only count; at exit write "ops N" and one
+//                                          "<kind> N" line per kind to <file>
+// Unarmed, each wrapper pays one relaxed load and a branch. Armed, mutating operations are
+// serialised (one lock held across the system call) so that no thread's write lands after
+// the loss was applied.
+enum class PowerLossMode { Count, Drop, Tear, Unrename };
+struct PowerLossSpec {
+  uint64_t at_op = 0;  // 1-based; 0: never (count only)
+  PowerLossMode mode = PowerLossMode::Drop;
+  uint64_t seed = 0;
+  bool exit = true;    // false (in-process tests): apply the loss, disarm, and carry on
+};
+// Replaces whatever SPECSTREAM_POWER_LOSS said; clears the recorded state.
+void arm_power_loss(const PowerLossSpec& spec);
+void disarm_power_loss();
+// Mutating operations counted since arm (what PowerLossSpec::at_op numbers).
+uint64_t power_loss_ops();
+// Applies the loss now (the spec's mode and seed), as at_op would, and disarms; returns the
+// one-line description the process would print. For in-process tests of the model.
+std::string power_loss_now();
+// The description of the last loss applied with exit = false ("" if none).
+std::string last_power_loss();
+
 // ---- thin checked wrappers (retry EINTR, loop short writes, throw IoError) ---------------
 int open_for_read(const std::string& path);  // refuses directories with a clear error
 void close_fd(int fd);
