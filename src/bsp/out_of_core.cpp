@@ -31,8 +31,11 @@
 #include <memory>
 
 #include "specstream/bsp/bsp_tree.hpp"
+#include "specstream/core/blob.hpp"
+#include "specstream/core/checksum.hpp"
 #include "specstream/core/error.hpp"
 #include "specstream/core/file_io.hpp"
+#include "specstream/core/interrupt.hpp"
 #include "specstream/core/units.hpp"
 
 namespace specstream::bsp {
@@ -169,11 +172,18 @@ Budget plan_budget(const store::StoreReader& in, const BlockParams& p, uint64_t 
 }
 
 // A private directory under temp_dir, removed with everything in it on destruction.
-class TempDir {
+// Where the partition files live. Without a journal: a private directory under temp_dir,
+// removed with everything in it on destruction (also on error). With one: the caller's fixed
+// directory, kept on error, so that a later process finds the files again.
+class WorkDir {
  public:
-  explicit TempDir(const std::string& parent) {
-    static std::atomic<uint64_t> counter{0};
+  WorkDir(const std::string& parent, bool fixed) : fixed_(fixed) {
     fileio::make_dirs(parent);
+    if (fixed) {
+      path_ = parent;
+      return;
+    }
+    static std::atomic<uint64_t> counter{0};
     path_ = (std::filesystem::path(parent) / ("specstream-bsp." + std::to_string(::getpid()) + "." +
                                               std::to_string(counter.fetch_add(1))))
                 .string();
@@ -181,25 +191,74 @@ class TempDir {
     std::filesystem::remove_all(path_, ec);
     fileio::make_dirs(path_);
   }
-  ~TempDir() {
+  ~WorkDir() {
+    if (fixed_) return;
     std::error_code ec;
     std::filesystem::remove_all(path_, ec);
   }
-  TempDir(const TempDir&) = delete;
-  TempDir& operator=(const TempDir&) = delete;
+  WorkDir(const WorkDir&) = delete;
+  WorkDir& operator=(const WorkDir&) = delete;
   const std::string& path() const { return path_; }
+  // Removes every file in the directory (a fresh start of a resumable build).
+  void clear() const {
+    std::error_code ec;
+    std::vector<std::filesystem::path> old;
+    for (const auto& e : std::filesystem::directory_iterator(path_, ec)) old.push_back(e.path());
+    for (const auto& p : old) std::filesystem::remove_all(p, ec);
+  }
 
  private:
   std::string path_;
+  bool fixed_;
 };
 
-// Appends records to a new temporary file through a bounded buffer (plain write(2)).
+// Hashes the first `size` bytes of `path` into `h`; false when the file is missing or shorter.
+bool hash_prefix(const std::string& path, uint64_t size, fileio::StreamingHash& h) {
+  h.reset();
+  std::error_code ec;
+  const auto have = std::filesystem::file_size(path, ec);
+  if (ec || have < size) return false;
+  if (size == 0) return true;
+  const int fd = fileio::open_for_read(path);
+  try {
+    std::vector<char> buf(size_t(std::min<uint64_t>(size, 1 << 20)));
+    for (uint64_t off = 0; off < size;) {
+      const size_t m = size_t(std::min<uint64_t>(buf.size(), size - off));
+      fileio::pread_all(fd, buf.data(), m, off, path);
+      h.update(buf.data(), m);
+      off += m;
+    }
+  } catch (...) {
+    fileio::close_fd(fd);
+    throw;
+  }
+  fileio::close_fd(fd);
+  return true;
+}
+
+// Appends records to a temporary partition file through a bounded buffer (plain write(2)),
+// keeping the xxHash64 of everything in the file. A resumed writer continues a file that a
+// killed process left: cut back to the length its checkpoint recorded (the caller has checked
+// that prefix against the recorded hash, which it passes in).
 class RecWriter {
  public:
-  RecWriter(std::string path, Rec* buffer, size_t capacity)
+  RecWriter(std::string path, Rec* buffer, size_t capacity, uint64_t keep_bytes = 0,
+            const fileio::StreamingHash* prefix_hash = nullptr)
       : path_(std::move(path)), buf_(buffer), cap_(capacity) {
-    fd_ = ::open(path_.c_str(), O_WRONLY | O_CREAT | O_TRUNC | O_CLOEXEC, 0600);
+    const int trunc = keep_bytes == 0 ? O_TRUNC : 0;
+    fd_ = ::open(path_.c_str(), O_WRONLY | O_CREAT | trunc | O_CLOEXEC, 0600);
     if (fd_ < 0) throw IoError("create", path_, errno);
+    if (keep_bytes > 0) {
+      fileio::truncate_fd(fd_, keep_bytes, path_);
+      if (::lseek(fd_, off_t(keep_bytes), SEEK_SET) < 0) {
+        const int e = errno;
+        ::close(fd_);
+        fd_ = -1;
+        throw IoError("seek", path_, e);
+      }
+      size_ = keep_bytes;
+      if (prefix_hash) hash_ = *prefix_hash;
+    }
   }
   ~RecWriter() {
     if (fd_ >= 0) ::close(fd_);
@@ -210,25 +269,35 @@ class RecWriter {
     buf_[used_++] = r;
     if (used_ == cap_) flush();
   }
-  void close() {
+  // Everything pushed so far is written and (durable) fsynced.
+  void sync(bool durable) {
     flush();
+    if (durable) fileio::fsync_fd(fd_, path_);
+  }
+  void close(bool durable) {
+    sync(durable);
     fileio::close_fd(fd_);
     fd_ = -1;
   }
-  uint64_t bytes() const { return bytes_; }
+  uint64_t size() const { return size_; }        // bytes in the file (after a flush)
+  uint64_t written() const { return written_; }  // bytes this writer wrote
+  uint64_t digest() const { return hash_.digest(); }
 
  private:
   void flush() {
     if (used_ == 0) return;
     fileio::write_all(fd_, buf_, used_ * sizeof(Rec), path_);
-    bytes_ += used_ * sizeof(Rec);
+    hash_.update(buf_, used_ * sizeof(Rec));
+    size_ += used_ * sizeof(Rec);
+    written_ += used_ * sizeof(Rec);
     used_ = 0;
   }
   std::string path_;
   Rec* buf_;
   size_t cap_, used_ = 0;
   int fd_ = -1;
-  uint64_t bytes_ = 0;
+  uint64_t size_ = 0, written_ = 0;
+  fileio::StreamingHash hash_;
 };
 
 // A node of the streamed part of the top tree: split by passes over the input store, or
@@ -272,6 +341,27 @@ void merge_hist(Histogram<T>& into, const Histogram<T>& h) {
   }
 }
 
+// Stages of a build, in order; a checkpoint records the stage it was made in.
+enum Stage : uint32_t { kSplit = 1, kDistribute = 2, kEmit = 3, kCommitted = 4 };
+constexpr uint32_t kTagState = 0x50534242;  // "BBSP"
+constexpr uint32_t kStateFormat = 1;
+// Partition files written by one distribution pass at most.
+constexpr size_t kMaxBuckets = 256;
+
+// A terminal node's partition file: its records in input order, `bytes` long, xxHash64 `hash`
+// (of those bytes, as written).
+struct Bucket {
+  uint32_t node = 0;  // in open_
+  uint64_t bytes = 0;
+  uint64_t hash = 0;
+};
+
+// A terminal node in depth-first order: its open node and its node in the block tree.
+struct Terminal {
+  uint32_t open = 0;
+  int32_t node = 0;
+};
+
 // The build. Above the in-core nodes the tree is made level by level: each level's nodes are
 // split by READ-ONLY passes over the input store (decoded in parallel; a point finds its node
 // by descending the splits made so far), a histogram along the node's axis narrows its median
@@ -281,95 +371,77 @@ void merge_hist(Histogram<T>& into, const Histogram<T>& h) {
 // to its node's bucket file; then the buckets are split in core in depth-first order, which
 // emits the blocks in store order. Min/max and counts are exact and merged in a fixed order,
 // so the passes' parallelism cannot change the tree.
+//
+// Units (a resumable build checkpoints at the end of each): a group of nodes split by
+// streaming passes; unit_points input points written to the partition files by the
+// distribution pass (all its files fsynced, their lengths and hashes recorded); the blocks of
+// about unit_points points appended to the output store, and the end of every terminal node
+// (the output writer's checkpoint); the commit of the output store.
 class Builder {
  public:
-  Builder(const store::StoreReader& in, const BlockParams& params, const Budget& budget,
-          const std::string& temp_dir, store::StoreWriter& out)
+  Builder(const store::StoreReader& in, const std::string& output, const BlockParams& params,
+          const Budget& budget, const std::string& temp_dir, const ResumeOptions& ro)
       : in_(in),
+        output_(output),
         params_(params),
         budget_(budget),
-        temp_(temp_dir),
-        out_(out),
+        ro_(ro),
+        journaled_(ro.journal != nullptr),
+        temp_(temp_dir, ro.journal != nullptr),
         arena_(int(std::max<uint32_t>(1, budget.workers))) {
     acct_.add(budget.io_bytes + budget.hist_bytes + budget.input_bytes + budget.writer_bytes +
               budget.block_bytes);
     scratch_.resize(std::max<uint32_t>(1, budget.workers));
+    wo_.chunk_points = params.chunk_points;
+    wo_.batch_chunks = budget.writer_batch;
+    if (journaled_) {
+      // A fixed name a later process finds; the job owns the output path.
+      wo_.temp_dir = output + ".partial";
+      wo_.replace_existing = true;
+    }
+  }
+
+  // In a journaled build a writer unwound by an error keeps its temporary, as a killed
+  // process would, so that the resume continues from its last checkpoint.
+  ~Builder() {
+    if (journaled_ && out_) {
+      try {
+        out_->abandon();
+      } catch (...) {
+      }
+    }
   }
 
   void run() {
     const uint64_t n = in_.count();
     if (n == 0) return;
-    if (fits_in_core(n)) {
-      reserve_core(n);
-      core_.resize(n);
-      Rec* recs = core_.data();
-      chunk_pass([&](const Point* p, size_t m, uint64_t first) {
-        for (size_t i = 0; i < m; ++i) recs[first + i] = Rec{p[i], first + i};
-      });
-      Box3 box;
-      for (const Rec& r : core_) box.add(r.pt.p);
-      const int32_t id = add_node(box, 0, n, -1);
-      in_core(recs, id);
-      return;
-    }
-    // First pass: the tight box, and a histogram per axis over the manifest bounds (which the
-    // decoded positions exceed by rounding at most: the bin function clamps).
-    {
-      struct Acc {
-        Box3 box;
-        Histogram<double> h[3];
-      };
-      const Box3& mb = in_.bounds();
-      tbb::enumerable_thread_specific<Acc> accs([&] {
-        Acc a;
-        for (int k = 0; k < 3; ++k) a.h[k].reset(mb.lo[k], mb.hi[k]);
-        return a;
-      });
-      chunk_pass([&](const Point* p, size_t m, uint64_t) {
-        Acc& a = accs.local();
-        for (size_t i = 0; i < m; ++i) {
-          a.box.add(p[i].p);
-          for (int k = 0; k < 3; ++k) a.h[k].add(p[i].p[k]);
-        }
-      });
-      OpenNode root;
-      root.count = n;
-      bool first = true;
-      Histogram<double> h[3];
-      for (Acc& a : accs) {
-        root.box.add(a.box);
-        for (int k = 0; k < 3; ++k) {
-          if (first) h[k] = std::move(a.h[k]);
-          else merge_hist(h[k], a.h[k]);
-        }
-        first = false;
-      }
-      root.axis = root.box.longest_axis();
-      root.hist = std::move(h[root.axis]);
-      root.has_hist = true;
-      open_.push_back(std::move(root));
-    }
-    std::vector<uint32_t> level{0};
-    while (!level.empty()) {
-      std::vector<uint32_t> split;
-      for (uint32_t o : level)
-        if (!open_[o].terminal) split.push_back(o);
-      if (split.empty()) break;
-      split_level(split);
-      level.clear();
-      for (uint32_t o : split) {
-        level.push_back(uint32_t(open_[o].child[0]));
-        level.push_back(uint32_t(open_[o].child[1]));
+    bool resumed = false;
+    if (journaled_)
+      resumed = ro_.journal->resume([&](const std::string& state) { load_state(state); });
+    if (!resumed) {
+      reset_state();
+      if (journaled_) {
+        temp_.clear();
+        std::error_code ec;
+        std::filesystem::remove_all(wo_.temp_dir, ec);
       }
     }
-    distribute();
-    emit(0, -1);
+    resumed_from = items_;
+    if (journaled_) ro_.journal->started(items_);
+    if (stage_ == kSplit) split_stage();
+    if (stage_ == kDistribute) distribute_stage();
+    if (stage_ == kEmit) emit_stage();
+    // kCommitted: the output store is complete; the caller reads its boxes back.
+    remove_buckets(dfs_.size());
   }
 
   BlockTree tree;
   BuildStats stats;
   Accounting acct_;
   uint64_t stats_points_read_ = 0;
+  uint64_t resumed_from = 0;  // items
+  uint64_t items() const { return items_; }
+  store::WriteSummary summary;
 
  private:
   bool fits_in_core(uint64_t n) const { return n * sizeof(Rec) <= budget_.core_bytes; }
@@ -388,23 +460,310 @@ class Builder {
     return int32_t(tree.nodes.size() - 1);
   }
 
+  // ---- progress, interrupts, checkpoints ---------------------------------------------------
+  void step() {
+    if (journaled_) ro_.journal->step(items_);
+  }
+  bool interrupted() const { return ro_.interruptible && interrupt_signal() != 0; }
+  void poll() {
+    if (ro_.interruptible) throw_if_interrupted();
+  }
+
+  void reset_state() {
+    stage_ = kSplit;
+    items_ = 0;
+    open_.clear();
+    level_.clear();
+    level_pos_ = 0;
+    buckets_.clear();
+    dist_group_ = dist_chunk_ = 0;
+    term_ = blocks_done_ = 0;
+    tree = BlockTree{};
+    dfs_.clear();
+  }
+
+  void checkpoint() {
+    if (!journaled_) return;
+    BlobWriter w(kTagState);
+    w.u32(kStateFormat);
+    w.u64(in_.store_id());
+    w.u64(in_.count());
+    w.u32(in_.attributes());
+    w.u32(params_.block_points);
+    w.u32(params_.chunk_points);
+    w.u32(params_.order_leaf_points);
+    w.u32(stage_);
+    w.u64(items_);
+    w.u64(open_.size());
+    for (const OpenNode& d : open_) {
+      w.pod(d.box);
+      w.u64(d.begin);
+      w.u64(d.count);
+      w.u32(uint32_t(d.axis));
+      w.f64(d.split.x);
+      w.u64(d.split.idx);
+      w.f64(d.plane);
+      w.u32(uint32_t(d.child[0]));
+      w.u32(uint32_t(d.child[1]));
+      w.u32(d.terminal ? 1 : 0);
+      // A frontier node's histogram (48 KiB) saves its resume a pass over the input.
+      w.u32(d.has_hist ? 1 : 0);
+      if (d.has_hist) {
+        w.f64(d.hist.a);
+        w.f64(d.hist.b);
+        w.f64(d.hist.scale);
+        w.vec(d.hist.count);
+        w.vec(d.hist.mn);
+        w.vec(d.hist.mx);
+      }
+    }
+    w.vec(level_);
+    w.u64(level_pos_);
+    w.u64(buckets_.size());
+    for (const Bucket& b : buckets_) {
+      w.u32(b.node);
+      w.u64(b.bytes);
+      w.u64(b.hash);
+    }
+    w.u64(dist_group_);
+    w.u64(dist_chunk_);
+    w.u64(term_);
+    w.u64(blocks_done_);
+    // The split planes of the in-core nodes made so far (everything else follows from open_).
+    w.u64(tree.nodes.size());
+    for (const BlockNode& d : tree.nodes) {
+      w.u32(uint32_t(d.axis));
+      w.f64(d.split);
+    }
+    w.str(stage_ == kEmit && out_ ? out_->checkpoint() : std::string());
+    ro_.journal->checkpoint(w.finish());
+    ++checkpoints_;
+    recent_terms_.push_back(term_);
+    if (recent_terms_.size() > 3) recent_terms_.erase(recent_terms_.begin());
+    // A partition file is deleted once none of the three newest checkpoints (those a resume
+    // tries) is before the end of its node.
+    if (stage_ == kEmit || stage_ == kCommitted)
+      remove_buckets(*std::min_element(recent_terms_.begin(), recent_terms_.end()));
+  }
+
+  // Restores the state of a checkpoint; throws FormatError / Error when it, or a file it
+  // needs, is damaged or missing (the caller then tries an older one). Nothing it does harms
+  // an older checkpoint: files are only cut back to lengths no older checkpoint exceeds.
+  void load_state(const std::string& blob) {
+    reset_state();
+    const std::string what = "bsp checkpoint";
+    BlobReader r(blob, kTagState, what);
+    if (r.u32() != kStateFormat) throw FormatError(what + ": another format version");
+    const uint64_t sid = r.u64(), cnt = r.u64();
+    const uint32_t attr = r.u32(), bp = r.u32(), cp = r.u32(), lp = r.u32();
+    if (sid != in_.store_id() || cnt != in_.count() || attr != in_.attributes() ||
+        bp != params_.block_points || cp != params_.chunk_points || lp != params_.order_leaf_points)
+      throw FormatError(what + ": made for another input store or other block parameters");
+    const uint32_t stage = r.u32();
+    if (stage < kSplit || stage > kCommitted) throw FormatError(what + ": unknown stage");
+    const uint64_t items = r.u64();
+    const uint64_t nopen = r.u64();
+    if (nopen > r.remaining() / 100) throw FormatError(what + ": node count beyond the blob");
+    std::vector<OpenNode> open(nopen);
+    for (uint64_t i = 0; i < nopen; ++i) {
+      OpenNode& d = open[i];
+      d.box = r.pod<Box3>();
+      d.begin = r.u64();
+      d.count = r.u64();
+      d.axis = int(r.u32());
+      d.split.x = r.f64();
+      d.split.idx = r.u64();
+      d.plane = r.f64();
+      d.child[0] = int32_t(r.u32());
+      d.child[1] = int32_t(r.u32());
+      d.terminal = r.u32() != 0;
+      d.has_hist = r.u32() != 0;
+      if (d.has_hist) {
+        d.hist.a = r.f64();
+        d.hist.b = r.f64();
+        d.hist.scale = r.f64();
+        d.hist.count = r.vec<uint64_t>();
+        d.hist.mn = r.vec<double>();
+        d.hist.mx = r.vec<double>();
+        if (d.hist.count.size() != kBins || d.hist.mn.size() != kBins || d.hist.mx.size() != kBins)
+          throw FormatError(what + ": bad histogram");
+      }
+    }
+    // Structure: the root holds every point, children follow their parent and split its
+    // range, terminals are leaves. (A blob passed its checksum; this guards the logic.)
+    if (!open.empty() && (open[0].begin != 0 || open[0].count != in_.count()))
+      throw FormatError(what + ": root does not hold the input");
+    for (uint64_t i = 0; i < nopen; ++i) {
+      const OpenNode& d = open[i];
+      if (d.axis < 0 || d.axis > 2) throw FormatError(what + ": bad axis");
+      if ((d.child[0] < 0) != (d.child[1] < 0)) throw FormatError(what + ": bad links");
+      if (d.child[0] < 0) continue;
+      if (d.terminal) throw FormatError(what + ": a terminal node is split");
+      for (int32_t c : d.child)
+        if (uint64_t(c) <= i || uint64_t(c) >= nopen) throw FormatError(what + ": bad links");
+      const OpenNode& l = open[size_t(d.child[0])];
+      const OpenNode& rr = open[size_t(d.child[1])];
+      if (l.begin != d.begin || l.count != d.count - d.count / 2 || rr.begin != d.begin + l.count ||
+          rr.count != d.count / 2)
+        throw FormatError(what + ": child ranges do not split their parent");
+    }
+    std::vector<uint32_t> level = r.vec<uint32_t>();
+    const uint64_t level_pos = r.u64();
+    for (uint32_t o : level)
+      if (o >= nopen) throw FormatError(what + ": bad level");
+    if (level_pos > level.size()) throw FormatError(what + ": bad level position");
+    const uint64_t nb = r.u64();
+    if (nb > r.remaining() / 20) throw FormatError(what + ": bucket count beyond the blob");
+    std::vector<Bucket> buckets(nb);
+    for (Bucket& b : buckets) {
+      b.node = r.u32();
+      b.bytes = r.u64();
+      b.hash = r.u64();
+      if (b.node >= nopen || open[b.node].child[0] >= 0 ||
+          b.bytes > open[b.node].count * sizeof(Rec))
+        throw FormatError(what + ": bad partition entry");
+    }
+    const uint64_t dist_group = r.u64(), dist_chunk = r.u64();
+    const uint64_t term = r.u64(), blocks_done = r.u64();
+    const uint64_t nnodes = r.u64();
+    if (nnodes > r.remaining() / 12) throw FormatError(what + ": tree size beyond the blob");
+    std::vector<std::pair<int32_t, double>> planes(nnodes);
+    for (auto& p : planes) {
+      p.first = int32_t(r.u32());
+      p.second = r.f64();
+    }
+    const std::string writer_state = r.str();
+    r.expect_end();
+
+    stage_ = Stage(stage);
+    items_ = items;
+    open_ = std::move(open);
+    level_ = std::move(level);
+    level_pos_ = level_pos;
+    buckets_ = std::move(buckets);
+    dist_group_ = dist_group;
+    dist_chunk_ = dist_chunk;
+    term_ = term;
+    blocks_done_ = blocks_done;
+
+    if (stage_ == kSplit) {
+      // The budget may differ from the checkpointing run's: which nodes are terminal
+      // follows this one (a node split further than needed changes nothing in the output).
+      for (OpenNode& d : open_)
+        if (d.child[0] < 0) d.terminal = is_terminal(d.count);
+      return;
+    }
+    // From the distribution on, the terminals are fixed: they must fit this budget.
+    for (size_t i = 0; i < open_.size(); ++i)
+      if (open_[i].child[0] < 0 && !is_terminal(open_[i].count))
+        throw Error(what + ": its partitions need more memory than this budget (" +
+                    format_bytes(budget_.core_bytes) + " of records) holds");
+    if (open_.empty()) throw FormatError(what + ": no tree");
+    if (buckets_.size() != count_leaves() && !(open_.size() == 1 && buckets_.empty()))
+      throw FormatError(what + ": partition list does not match the tree");
+    if (stage_ == kDistribute) {
+      if (dist_group_ >= buckets_.size() || dist_chunk_ > in_.chunk_count())
+        throw FormatError(what + ": distribution position out of range");
+      check_group_files();
+      return;
+    }
+    build_skeleton();
+    if (planes.size() != tree.nodes.size())
+      throw FormatError(what + ": tree size differs from its skeleton");
+    for (size_t i = 0; i < planes.size(); ++i) {
+      tree.nodes[i].axis = planes[i].first;
+      tree.nodes[i].split = planes[i].second;
+    }
+    if (term_ > dfs_.size() || blocks_done_ > tree.blocks.size())
+      throw FormatError(what + ": emission position out of range");
+    if (stage_ == kCommitted) {
+      store::StoreReader check(output_);  // the committed store (validated manifest)
+      if (check.count() != in_.count()) throw FormatError(output_ + ": point count differs");
+      return;
+    }
+    if (term_ < dfs_.size()) {
+      const BlockNode& t = tree.nodes[size_t(dfs_[term_].node)];
+      const uint64_t at = point_of_block(blocks_done_);
+      if (at < t.begin || at >= t.end) throw FormatError(what + ": emission position mismatch");
+    } else if (blocks_done_ != tree.blocks.size()) {
+      throw FormatError(what + ": emission position mismatch");
+    }
+    // Last: the writer (it re-verifies its chunks). A resumed writer that is destroyed
+    // removes its temporary, so nothing may fail after it.
+    out_ = store::StoreWriter::resume(output_, writer_state, wo_);
+    if (out_->count() != point_of_block(blocks_done_)) {
+      out_->abandon();
+      out_.reset();
+      throw FormatError(what + ": the output holds another number of points");
+    }
+    recent_terms_.assign(1, term_);
+  }
+
+  uint64_t count_leaves() const {
+    uint64_t k = 0;
+    for (const OpenNode& d : open_) k += d.child[0] < 0;
+    return k;
+  }
+  uint64_t point_of_block(uint64_t b) const {
+    return b < tree.blocks.size() ? tree.nodes[tree.blocks[b]].begin : in_.count();
+  }
+
+  // The partition files of the distribution group in progress, against their checkpointed
+  // lengths and hashes. A damaged one restarts the group's pass from its first chunk.
+  void check_group_files() {
+    group_hash_.assign(std::min(kMaxBuckets, buckets_.size() - dist_group_),
+                       fileio::StreamingHash{});
+    if (dist_chunk_ == 0) return;
+    for (size_t s = 0; s < group_hash_.size(); ++s) {
+      const Bucket& b = buckets_[dist_group_ + s];
+      const std::string path = bucket_path(b.node);
+      if (!hash_prefix(path, b.bytes, group_hash_[s]) || group_hash_[s].digest() != b.hash) {
+        if (ro_.journal)
+          ro_.journal->note("bsp: partition file " + path +
+                            " is shorter than or differs from its checkpoint; its distribution"
+                            " pass is redone");
+        for (size_t k = 0; k < group_hash_.size(); ++k) {
+          buckets_[dist_group_ + k].bytes = 0;
+          buckets_[dist_group_ + k].hash = fileio::StreamingHash{}.digest();
+          group_hash_[k].reset();
+        }
+        dist_chunk_ = 0;
+        return;
+      }
+    }
+  }
+
   // ---- passes ----------------------------------------------------------------------------
   // fn(points, n, first_index) for every chunk of the input store, chunks in parallel (in
-  // the arena of budget_.workers threads, so the decode buffers stay within the budget).
+  // the arena of budget_.workers threads, so the decode buffers stay within the budget), in
+  // batches: between two, the pass reports progress and polls for an interrupt.
   template <class Fn>
-  void chunk_pass(Fn&& fn) {
+  void chunk_pass(Fn&& fn, bool count_items = true) {
     stats_points_read_ += in_.count();
     stats.bytes_read += in_.compressed_bytes();
     tbb::enumerable_thread_specific<std::vector<Point>> bufs;
-    arena_.execute([&] {
-      tbb::parallel_for(tbb::blocked_range<uint64_t>(0, in_.chunk_count(), 1), [&](auto& r) {
-        std::vector<Point>& buf = bufs.local();
-        for (uint64_t c = r.begin(); c != r.end(); ++c) {
-          in_.decode_chunk(c, buf);
-          fn(static_cast<const Point*>(buf.data()), buf.size(), in_.chunk_info(c).first_point);
-        }
+    const uint64_t chunks = in_.chunk_count();
+    const uint64_t batch = std::max<uint64_t>(8, 4 * uint64_t(budget_.workers));
+    for (uint64_t c0 = 0; c0 < chunks; c0 += batch) {
+      const uint64_t c1 = std::min(chunks, c0 + batch);
+      arena_.execute([&] {
+        tbb::parallel_for(tbb::blocked_range<uint64_t>(c0, c1, 1), [&](auto& r) {
+          std::vector<Point>& buf = bufs.local();
+          for (uint64_t c = r.begin(); c != r.end(); ++c) {
+            in_.decode_chunk(c, buf);
+            fn(static_cast<const Point*>(buf.data()), buf.size(), in_.chunk_info(c).first_point);
+          }
+        });
       });
-    });
+      if (count_items) {
+        items_ += chunk_first(c1) - chunk_first(c0);
+        step();
+      }
+      poll();
+    }
+  }
+  uint64_t chunk_first(uint64_t c) const {
+    return c < in_.chunk_count() ? in_.chunk_info(c).first_point : in_.count();
   }
 
   // The frontier node a point belongs to: down the splits made so far.
@@ -552,7 +911,10 @@ class Builder {
   }
 
   // Splits the nodes of one level, in groups whose accumulators fit the histogram area.
-  void split_level(const std::vector<uint32_t>& split) {
+  // Splits the nodes of the level in progress (level_), from level_pos_ on, in groups whose
+  // accumulators fit the histogram area; each group is a unit.
+  void split_level() {
+    const std::vector<uint32_t>& split = level_;
     const uint64_t workers = std::max<uint32_t>(1, budget_.workers);
     // The children's histograms (kept for the next level) are made in the split pass when
     // the whole level's fit in half the area; otherwise the next level makes them in a pass.
@@ -563,12 +925,17 @@ class Builder {
     // At most core_cap() nodes a group, so that one record inside each interval fits.
     const size_t group_size =
         size_t(std::clamp<uint64_t>(area / per_node, 1, std::max<uint64_t>(1, core_cap())));
-    for (size_t g0 = 0; g0 < split.size(); g0 += group_size) {
-      const std::vector<uint32_t> group(
-          split.begin() + ptrdiff_t(g0),
-          split.begin() + ptrdiff_t(std::min(split.size(), g0 + group_size)));
-      hist_pass(group);
-      split_group(group, with_hists);
+    while (level_pos_ < split.size()) {
+      const size_t g0 = level_pos_, g1 = std::min(split.size(), g0 + group_size);
+      std::vector<uint32_t> group;
+      for (size_t i = g0; i < g1; ++i)  // (a resume with a larger budget may find terminals)
+        if (open_[split[i]].child[0] < 0 && !open_[split[i]].terminal) group.push_back(split[i]);
+      if (!group.empty()) {
+        hist_pass(group);
+        split_group(group, with_hists);
+      }
+      level_pos_ = g1;
+      checkpoint();  // a unit: this group's nodes are split
     }
   }
 
@@ -715,95 +1082,345 @@ class Builder {
     acct_.sub(inside_total * sizeof(Rec));
   }
 
+
+  // ---- stage 1: the streamed splits ------------------------------------------------------
+  void split_stage() {
+    const uint64_t n = in_.count();
+    if (open_.empty()) {
+      if (fits_in_core(n)) {
+        // The whole input is one terminal node, read from the input store itself.
+        OpenNode root;
+        root.count = n;
+        root.terminal = true;
+        open_.push_back(std::move(root));
+      } else {
+        first_pass();
+      }
+    }
+    while (true) {
+      if (level_pos_ >= level_.size()) {
+        // The next level: the leaves still too large (the children of the last level, in
+        // the order it made them; after a resume with a smaller budget, others too).
+        level_.clear();
+        level_pos_ = 0;
+        for (uint32_t o = 0; o < open_.size(); ++o)
+          if (open_[o].child[0] < 0 && !open_[o].terminal) level_.push_back(o);
+        if (level_.empty()) break;
+      }
+      split_level();
+    }
+    if (open_.size() == 1) {
+      start_emit();
+      return;
+    }
+    for (uint32_t o = 0; o < open_.size(); ++o)
+      if (open_[o].child[0] < 0) buckets_.push_back(Bucket{o, 0, fileio::StreamingHash{}.digest()});
+    stage_ = kDistribute;
+    dist_group_ = dist_chunk_ = 0;
+    group_hash_.assign(std::min(kMaxBuckets, buckets_.size()), fileio::StreamingHash{});
+  }
+
+  // The tight box, and a histogram per axis over the manifest bounds (which the decoded
+  // positions exceed by rounding at most: the bin function clamps).
+  void first_pass() {
+    struct Acc {
+      Box3 box;
+      Histogram<double> h[3];
+    };
+    const Box3& mb = in_.bounds();
+    tbb::enumerable_thread_specific<Acc> accs([&] {
+      Acc a;
+      for (int k = 0; k < 3; ++k) a.h[k].reset(mb.lo[k], mb.hi[k]);
+      return a;
+    });
+    chunk_pass([&](const Point* p, size_t m, uint64_t) {
+      Acc& a = accs.local();
+      for (size_t i = 0; i < m; ++i) {
+        a.box.add(p[i].p);
+        for (int k = 0; k < 3; ++k) a.h[k].add(p[i].p[k]);
+      }
+    });
+    OpenNode root;
+    root.count = in_.count();
+    bool first = true;
+    Histogram<double> h[3];
+    for (Acc& a : accs) {
+      root.box.add(a.box);
+      for (int k = 0; k < 3; ++k) {
+        if (first) h[k] = std::move(a.h[k]);
+        else merge_hist(h[k], a.h[k]);
+      }
+      first = false;
+    }
+    root.axis = root.box.longest_axis();
+    root.hist = std::move(h[root.axis]);
+    root.has_hist = true;
+    open_.push_back(std::move(root));
+  }
+
+  // ---- stage 2: the distribution ---------------------------------------------------------
   // Writes every point once, to the bucket file of its terminal node (in passes of at most
   // kMaxBuckets files); within a bucket the records are in input order.
-  void distribute() {
-    std::vector<uint32_t> terms;
-    for (uint32_t o = 0; o < open_.size(); ++o)
-      if (open_[o].child[0] < 0) terms.push_back(o);
-    constexpr size_t kMaxBuckets = 256;
-    bucket_.assign(open_.size(), -1);
+  void distribute_stage() {
+    while (dist_group_ < buckets_.size()) {
+      const size_t G = std::min(kMaxBuckets, buckets_.size() - dist_group_);
+      distribute_pass(dist_group_, G, dist_chunk_, true);
+      dist_group_ += G;
+      dist_chunk_ = 0;
+      if (dist_group_ < buckets_.size()) {
+        group_hash_.assign(std::min(kMaxBuckets, buckets_.size() - dist_group_),
+                           fileio::StreamingHash{});
+        checkpoint();
+        poll();
+      }
+    }
+    start_emit();
+  }
+
+  // One pass over the input from chunk `from`, appending to the files of buckets_[first,
+  // first + G). With `units` the files continue from their checkpointed lengths (group_hash_
+  // holds the hashes of those prefixes) and every unit_points input points the files are
+  // fsynced and the state journaled; without, the files are written anew (a damaged file
+  // made again).
+  void distribute_pass(size_t first, size_t G, uint64_t from, bool units) {
     const uint64_t workers = std::max<uint32_t>(1, budget_.workers);
     const size_t batch = size_t(2 * workers);
     std::vector<std::vector<Point>> pts(batch);
     std::vector<std::vector<uint32_t>> where(batch);
-    for (size_t g0 = 0; g0 < terms.size(); g0 += kMaxBuckets) {
-      const size_t G = std::min(kMaxBuckets, terms.size() - g0);
-      const size_t cap = std::max<size_t>(64, budget_.io_bytes / G / sizeof(Rec));
-      std::vector<Rec> buffers(G * cap);
-      std::vector<std::unique_ptr<RecWriter>> w(G);
-      std::vector<int32_t> slot(open_.size(), -1);
+    const size_t cap = std::max<size_t>(64, budget_.io_bytes / G / sizeof(Rec));
+    std::vector<Rec> buffers(G * cap);
+    std::vector<std::unique_ptr<RecWriter>> w(G);
+    std::vector<int32_t> slot(open_.size(), -1);
+    for (size_t s = 0; s < G; ++s) {
+      const Bucket& b = buckets_[first + s];
+      slot[b.node] = int32_t(s);
+      const bool cont = units && from > 0;
+      w[s] = std::make_unique<RecWriter>(bucket_path(b.node), buffers.data() + s * cap, cap,
+                                         cont ? b.bytes : 0, cont ? &group_hash_[s] : nullptr);
+    }
+    auto record = [&] {
       for (size_t s = 0; s < G; ++s) {
-        const uint32_t o = terms[g0 + s];
-        slot[o] = int32_t(s);
-        bucket_[o] = int32_t(g0 + s);
-        w[s] = std::make_unique<RecWriter>(bucket_path(o), buffers.data() + s * cap, cap);
+        buckets_[first + s].bytes = w[s]->size();
+        buckets_[first + s].hash = w[s]->digest();
       }
-      stats_points_read_ += in_.count();
-      stats.bytes_read += in_.compressed_bytes();
-      const uint64_t chunks = in_.chunk_count();
-      for (uint64_t c0 = 0; c0 < chunks; c0 += batch) {
-        const size_t m = size_t(std::min<uint64_t>(batch, chunks - c0));
-        arena_.execute([&] {
-          tbb::parallel_for(size_t(0), m, [&](size_t k) {
-            in_.decode_chunk(c0 + k, pts[k]);
-            const uint64_t first = in_.chunk_info(c0 + k).first_point;
-            where[k].resize(pts[k].size());
-            for (size_t i = 0; i < pts[k].size(); ++i)
-              where[k][i] = descend(pts[k][i], first + i);
-          });
+    };
+    const uint64_t chunks = in_.chunk_count();
+    // A checkpoint fsyncs all G files: with many, the unit grows so that the fsyncs stay
+    // a small cost per point.
+    const uint64_t unit = std::max<uint64_t>(1, ro_.unit_points) * std::max<uint64_t>(1, G / 8);
+    uint64_t since = 0;
+    stats_points_read_ += chunk_first(chunks) - chunk_first(from);
+    for (uint64_t c0 = from; c0 < chunks; c0 += batch) {
+      const size_t m = size_t(std::min<uint64_t>(batch, chunks - c0));
+      arena_.execute([&] {
+        tbb::parallel_for(size_t(0), m, [&](size_t k) {
+          in_.decode_chunk(c0 + k, pts[k]);
+          stats_bytes_read_.fetch_add(in_.chunk_info(c0 + k).compressed_size);
+          const uint64_t first_point = in_.chunk_info(c0 + k).first_point;
+          where[k].resize(pts[k].size());
+          for (size_t i = 0; i < pts[k].size(); ++i)
+            where[k][i] = descend(pts[k][i], first_point + i);
         });
-        for (size_t k = 0; k < m; ++k) {
-          const uint64_t first = in_.chunk_info(c0 + k).first_point;
-          for (size_t i = 0; i < pts[k].size(); ++i) {
-            const int32_t s = slot[where[k][i]];
-            if (s >= 0) w[size_t(s)]->push(Rec{pts[k][i], first + i});
-          }
+      });
+      for (size_t k = 0; k < m; ++k) {
+        const uint64_t first_point = in_.chunk_info(c0 + k).first_point;
+        for (size_t i = 0; i < pts[k].size(); ++i) {
+          const int32_t s = slot[where[k][i]];
+          if (s >= 0) w[size_t(s)]->push(Rec{pts[k][i], first_point + i});
         }
       }
-      for (auto& x : w) {
-        x->close();
-        stats.bytes_written += x->bytes();
+      if (!units) continue;
+      const uint64_t done = chunk_first(c0 + m) - chunk_first(c0);
+      items_ += done;
+      since += done;
+      step();
+      const bool stop = interrupted();
+      if (c0 + m < chunks && (since >= unit || stop)) {
+        for (auto& x : w) x->sync(journaled_);
+        record();
+        dist_chunk_ = c0 + m;
+        checkpoint();
+        since = 0;
+        if (stop) poll();
       }
     }
+    for (auto& x : w) {
+      x->close(journaled_);
+      stats.bytes_written += x->written();
+    }
+    record();
   }
 
   std::string bucket_path(uint32_t o) const {
     return temp_.path() + "/node" + std::to_string(o) + ".bin";
   }
 
-  // Adds the streamed nodes to the tree in depth-first pre-order, splitting each bucket in
-  // core as it is reached (so the blocks reach the output store in order).
-  int32_t emit(uint32_t o, int32_t parent) {
-    const OpenNode d = open_[o];
+  // Deletes the partition files of the terminals before dfs position `t`.
+  void remove_buckets(size_t t) {
+    for (; removed_ < std::min(t, dfs_.size()); ++removed_) {
+      if (open_.size() == 1) continue;  // the input store was the source
+      std::error_code ec;
+      std::filesystem::remove(bucket_path(dfs_[removed_].open), ec);
+    }
+  }
+
+  // ---- stage 3: the blocks ---------------------------------------------------------------
+  void start_emit() {
+    stage_ = kEmit;
+    term_ = blocks_done_ = 0;
+    build_skeleton();
+    std::error_code ec;
+    if (journaled_) std::filesystem::remove_all(wo_.temp_dir, ec);
+    out_ = std::make_unique<store::StoreWriter>(output_, in_.attributes(), wo_);
+    checkpoint();
+    poll();
+  }
+
+  // The whole tree's nodes in depth-first pre-order: the streamed nodes (with their planes),
+  // and below each terminal the shape of its in-core subtree, which depends on its point
+  // count and block_points only. The in-core splits fill in the axes and planes later.
+  void build_skeleton() {
+    tree.nodes.clear();
+    tree.blocks.clear();
+    dfs_.clear();
+    removed_ = 0;
+    skeleton_open(0, -1);
+    for (size_t i = 0; i < tree.nodes.size(); ++i)
+      if (tree.nodes[i].count() <= params_.block_points) {
+        tree.nodes[i].block = int32_t(tree.blocks.size());
+        tree.blocks.push_back(uint32_t(i));
+      }
+  }
+  int32_t skeleton_open(uint32_t o, int32_t parent) {
+    const OpenNode& d = open_[o];
     const int32_t id = add_node(d.box, d.begin, d.count, parent);
     if (d.child[0] < 0) {
-      const std::string path = bucket_path(o);
-      reserve_core(d.count);
-      core_.resize(d.count);
-      const int fd = fileio::open_for_read(path);
-      try {
-        (void)::posix_fadvise(fd, 0, 0, POSIX_FADV_SEQUENTIAL);
-        fileio::pread_all(fd, core_.data(), d.count * sizeof(Rec), 0, path);
-      } catch (...) {
-        fileio::close_fd(fd);
-        throw;
-      }
-      fileio::close_fd(fd);
-      std::error_code ec;
-      std::filesystem::remove(path, ec);
-      stats_points_read_ += d.count;
-      stats.bytes_read += d.count * sizeof(Rec);
-      in_core(core_.data(), id);
+      dfs_.push_back(Terminal{o, id});
+      skeleton(id);
       return id;
     }
     tree.nodes[size_t(id)].axis = d.axis;
     tree.nodes[size_t(id)].split = d.plane;
-    const int32_t l = emit(uint32_t(d.child[0]), id);
-    const int32_t r = emit(uint32_t(d.child[1]), id);
+    const int32_t l = skeleton_open(uint32_t(d.child[0]), id);
+    const int32_t r = skeleton_open(uint32_t(d.child[1]), id);
     tree.nodes[size_t(id)].left = l;
     tree.nodes[size_t(id)].right = r;
     return id;
+  }
+  void skeleton(int32_t id) {
+    const uint64_t n = tree.nodes[size_t(id)].count();
+    if (n <= params_.block_points) return;
+    const uint64_t begin = tree.nodes[size_t(id)].begin, nl = n - n / 2;
+    const int32_t l = add_node(Box3{}, begin, nl, id);
+    tree.nodes[size_t(id)].left = l;
+    skeleton(l);
+    const int32_t r = add_node(Box3{}, begin + nl, n - nl, id);
+    tree.nodes[size_t(id)].right = r;
+    skeleton(r);
+  }
+
+  void emit_stage() {
+    for (; term_ < dfs_.size();) {
+      emit_terminal(dfs_[term_]);
+      ++term_;
+      if (term_ < dfs_.size()) {
+        checkpoint();
+        poll();
+      }
+    }
+    summary = out_->commit();
+    out_.reset();
+    stage_ = kCommitted;
+    checkpoint();
+  }
+
+  // Reads a terminal's records into the core area: the input store itself when it is the
+  // only node, else its partition file, checked against the length and hash the
+  // distribution recorded (a damaged or missing file is written again by one pass).
+  void load_terminal(const Terminal& t) {
+    const OpenNode& d = open_[t.open];
+    reserve_core(d.count);
+    core_.resize(d.count);
+    if (open_.size() == 1) {
+      Rec* recs = core_.data();
+      chunk_pass([&](const Point* p, size_t m, uint64_t first) {
+        for (size_t i = 0; i < m; ++i) recs[first + i] = Rec{p[i], first + i};
+      }, false);
+      return;
+    }
+    size_t bi = 0;
+    while (bi < buckets_.size() && buckets_[bi].node != t.open) ++bi;
+    if (bi == buckets_.size()) throw Error("internal: terminal without a partition file");
+    const std::string path = bucket_path(t.open);
+    for (int attempt = 0;; ++attempt) {
+      const uint64_t bytes = d.count * sizeof(Rec);
+      bool ok = false;
+      std::error_code ec;
+      if (buckets_[bi].bytes == bytes && std::filesystem::file_size(path, ec) == bytes && !ec) {
+        const int fd = fileio::open_for_read(path);
+        try {
+          (void)::posix_fadvise(fd, 0, 0, POSIX_FADV_SEQUENTIAL);
+          fileio::pread_all(fd, core_.data(), bytes, 0, path);
+        } catch (...) {
+          fileio::close_fd(fd);
+          throw;
+        }
+        fileio::close_fd(fd);
+        stats_points_read_ += d.count;
+        stats.bytes_read += bytes;
+        ok = !journaled_ || xxh64(core_.data(), bytes, 0) == buckets_[bi].hash;
+      }
+      if (ok) return;
+      if (attempt > 0) throw Error(path + ": partition file written again is still unreadable");
+      if (ro_.journal)
+        ro_.journal->note("bsp: partition file " + path +
+                          " is missing or differs from its checkpoint; it is written again");
+      // Its unit again: one pass over the input writing this file only (its padding bytes
+      // may differ, so its new hash is taken as it is).
+      distribute_pass(bi, 1, 0, false);
+      ++rewritten_buckets_;
+    }
+  }
+
+  void emit_terminal(const Terminal& t) {
+    load_terminal(t);
+    Rec* recs = core_.data();
+    const uint64_t n = core_.size();
+    Box3 box;
+    for (uint64_t i = 0; i < n; ++i) box.add(recs[i].pt.p);
+    tree.nodes[size_t(t.node)].box = box;
+    // A resumed terminal: the subtrees whose blocks are all in the output are not split again.
+    const uint64_t done_end = point_of_block(blocks_done_);
+    const uint64_t base = tree.nodes[size_t(t.node)].begin;
+    arena_.execute([&] { split_in_core(recs, base, t.node, done_end); });
+    const uint64_t end = tree.nodes[size_t(t.node)].end;
+    uint64_t b1 = blocks_done_;
+    while (b1 < tree.blocks.size() && tree.nodes[tree.blocks[b1]].begin < end) ++b1;
+    const size_t w = scratch_.size();
+    const uint64_t unit = std::max<uint64_t>(1, ro_.unit_points);
+    uint64_t since = 0;
+    for (uint64_t b0 = blocks_done_; b0 < b1; b0 += w) {
+      const size_t m = size_t(std::min<uint64_t>(w, b1 - b0));
+      arena_.execute([&] {
+        tbb::parallel_for(size_t(0), m, [&](size_t k) {
+          const BlockNode& d = tree.nodes[tree.blocks[b0 + k]];
+          order_block(recs + (d.begin - base), d.count(), scratch_[k]);
+        });
+      });
+      for (size_t k = 0; k < m; ++k) {
+        out_->append(scratch_[k].pts.data(), scratch_[k].pts.size());
+        ++blocks_done_;
+        items_ += scratch_[k].pts.size();
+        since += scratch_[k].pts.size();
+        step();
+      }
+      const bool stop = interrupted();
+      if (blocks_done_ < b1 && (since >= unit || stop)) {
+        checkpoint();
+        since = 0;
+        if (stop) poll();
+      }
+    }
   }
 
   // The core area: one vector reused for every load (so buckets do not each allocate and
@@ -817,55 +1434,16 @@ class Builder {
   }
 
   // ---- in core ---------------------------------------------------------------------------
-  // Node `id` (already added, box set) holds recs[0, n). The shape of its subtree (ranges,
-  // links, pre-order ids) depends on n and block_points only, so it is laid out first; then
-  // the splits run in parallel on disjoint ranges, each writing only its own nodes (the result
-  // cannot depend on scheduling); then the blocks are ordered, a few in parallel, and
-  // appended in order.
-  void in_core(Rec* recs, int32_t id) {
-    const size_t first = size_t(id);
-    skeleton(id);
-    const uint64_t base = tree.nodes[first].begin;
-    arena_.execute([&] { split_in_core(recs, base, id); });
-    std::vector<int32_t> blocks;
-    for (size_t i = first; i < tree.nodes.size(); ++i)
-      if (tree.nodes[i].left < 0) blocks.push_back(int32_t(i));
-    const size_t w = scratch_.size();
-    for (size_t b0 = 0; b0 < blocks.size(); b0 += w) {
-      const size_t m = std::min(w, blocks.size() - b0);
-      arena_.execute([&] {
-        tbb::parallel_for(size_t(0), m, [&](size_t k) {
-          const BlockNode& d = tree.nodes[size_t(blocks[b0 + k])];
-          order_block(recs + (d.begin - base), d.count(), scratch_[k]);
-        });
-      });
-      for (size_t k = 0; k < m; ++k) {
-        const int32_t b = blocks[b0 + k];
-        out_.append(scratch_[k].pts.data(), scratch_[k].pts.size());
-        tree.nodes[size_t(b)].block = int32_t(tree.blocks.size());
-        tree.blocks.push_back(uint32_t(b));
-      }
-    }
-  }
-
-  void skeleton(int32_t id) {
-    const uint64_t n = tree.nodes[size_t(id)].count();
-    if (n <= params_.block_points) return;
-    const uint64_t begin = tree.nodes[size_t(id)].begin, nl = n - n / 2;
-    const int32_t l = add_node(Box3{}, begin, nl, id);
-    tree.nodes[size_t(id)].left = l;
-    skeleton(l);
-    const int32_t r = add_node(Box3{}, begin + nl, n - nl, id);
-    tree.nodes[size_t(id)].right = r;
-    skeleton(r);
-  }
-
-  // recs[0] is store position `base`.
-  void split_in_core(Rec* recs, uint64_t base, int32_t id) {
+  // Node `id` (box set) holds recs[0, n) (recs[0] is store position `base`). The shape of its
+  // subtree is laid out already; the splits run in parallel on disjoint ranges, each writing
+  // only its own nodes (the result cannot depend on scheduling). A subtree that ends at or
+  // before `done_end` (its blocks are in the output: a resumed terminal) is not split again.
+  void split_in_core(Rec* recs, uint64_t base, int32_t id, uint64_t done_end) {
     BlockNode& d = tree.nodes[size_t(id)];
-    if (d.left < 0) return;
+    if (d.left < 0 || d.end <= done_end) return;
     Rec* b = recs + (d.begin - base);
     const uint64_t n = d.count(), nl = n - n / 2;
+    if (n >= kParallelSplitPoints) poll();
     const int axis = d.box.longest_axis();
     std::nth_element(b, b + (nl - 1), b + n, by_key(axis));
     Box3 lb, rb;
@@ -877,11 +1455,11 @@ class Builder {
     tree.nodes[size_t(d.right)].box = rb;
     const int32_t l = d.left, r = d.right;
     if (n >= kParallelSplitPoints) {
-      tbb::parallel_invoke([&] { split_in_core(recs, base, l); },
-                           [&] { split_in_core(recs, base, r); });
+      tbb::parallel_invoke([&] { split_in_core(recs, base, l, done_end); },
+                           [&] { split_in_core(recs, base, r, done_end); });
     } else {
-      split_in_core(recs, base, l);
-      split_in_core(recs, base, r);
+      split_in_core(recs, base, l, done_end);
+      split_in_core(recs, base, r, done_end);
     }
   }
 
@@ -919,16 +1497,40 @@ class Builder {
     }
   }
 
+
   const store::StoreReader& in_;
+  std::string output_;
   BlockParams params_;
   Budget budget_;
-  TempDir temp_;
-  store::StoreWriter& out_;
+  ResumeOptions ro_;
+  bool journaled_;
+  WorkDir temp_;
+  store::WriterOptions wo_;
+  std::unique_ptr<store::StoreWriter> out_;
   tbb::task_arena arena_;
   std::vector<OpenNode> open_;
-  std::vector<int32_t> slot_, bucket_;
+  std::vector<int32_t> slot_;
   std::vector<Rec> core_;
   std::vector<BlockScratch> scratch_;
+  // The state a checkpoint records.
+  Stage stage_ = kSplit;
+  uint64_t items_ = 0;
+  std::vector<uint32_t> level_;  // the nodes of the level being split by streaming passes
+  uint64_t level_pos_ = 0;       // its first node not yet split (a group starts there)
+  std::vector<Bucket> buckets_;  // the terminals' partition files, in open_ order
+  uint64_t dist_group_ = 0, dist_chunk_ = 0;  // distribution: first bucket of the pass, chunk
+  uint64_t term_ = 0, blocks_done_ = 0;       // emission: terminal in dfs_, blocks appended
+  // Derived.
+  std::vector<Terminal> dfs_;  // terminals in depth-first order (the order of their blocks)
+  std::vector<fileio::StreamingHash> group_hash_;
+  std::vector<uint64_t> recent_terms_;
+  size_t removed_ = 0;
+  uint64_t checkpoints_ = 0;
+
+ public:
+  std::atomic<uint64_t> stats_bytes_read_{0};
+  uint64_t rewritten_buckets_ = 0;
+  uint64_t checkpoint_count() const { return checkpoints_; }
 };
 
 double process_cpu_seconds() {
@@ -965,10 +1567,18 @@ void check_tree_matches_store(const BlockTree& tree, const store::StoreReader& s
                        " points; store: id " + std::to_string(store.store_id()) + ", " +
                        std::to_string(store.count()) + " points)");
 }
-
 BlockTree build_blocks(const store::StoreReader& input, const std::string& output_store,
                        const BlockParams& params, uint64_t memory_bytes,
                        const std::string& temp_dir, BuildStats* stats) {
+  ResumeOptions ro;
+  ro.interruptible = false;
+  return build_blocks(input, output_store, params, memory_bytes, temp_dir, ro, stats);
+}
+
+BlockTree build_blocks(const store::StoreReader& input, const std::string& output_store,
+                       const BlockParams& params, uint64_t memory_bytes,
+                       const std::string& work_dir, const ResumeOptions& resume,
+                       BuildStats* stats) {
   const auto t0 = std::chrono::steady_clock::now();
   const double cpu0 = process_cpu_seconds();
   const uint64_t need = min_memory_bytes(input, params);
@@ -978,21 +1588,31 @@ BlockTree build_blocks(const store::StoreReader& input, const std::string& outpu
                 " points per block: it needs at least " + format_bytes(need));
   const Budget budget = plan_budget(input, params, memory_bytes);
 
-  store::WriterOptions wo;
-  wo.chunk_points = params.chunk_points;
-  wo.batch_chunks = budget.writer_batch;
   BlockTree tree;
   BuildStats st;
   uint64_t points_read = 0;
   {
-    store::StoreWriter writer(output_store, input.attributes(), wo);
-    Builder b(input, params, budget, temp_dir, writer);
-    b.run();
-    const store::WriteSummary sum = writer.commit();
+    Builder b(input, output_store, params, budget, work_dir, resume);
+    if (input.count() == 0) {
+      // Nothing to split: an empty output store (the writer's rules for an existing one).
+      store::WriterOptions wo;
+      wo.chunk_points = params.chunk_points;
+      wo.replace_existing = resume.journal != nullptr;
+      store::StoreWriter w(output_store, input.attributes(), wo);
+      st.bytes_written += w.commit().file_bytes;
+    } else {
+      b.run();
+    }
     tree = std::move(b.tree);
-    st = b.stats;
+    st.bytes_written += b.stats.bytes_written + b.summary.file_bytes;
+    st.bytes_read = b.stats.bytes_read + b.stats_bytes_read_.load();
+    st.out_of_core_nodes = b.stats.out_of_core_nodes;
+    st.refine_passes = b.stats.refine_passes;
     st.peak_buffer_bytes = b.acct_.peak;
-    st.bytes_written += sum.file_bytes;
+    st.resumed_from_items = b.resumed_from;
+    st.items = b.items();
+    st.checkpoints = b.checkpoint_count();
+    st.rewritten_partitions = b.rewritten_buckets_;
     points_read = b.stats_points_read_;
   }
   tree.points = input.count();

@@ -399,13 +399,36 @@ uint64_t phase_import(Ctx& c, const std::string& input, const std::string& store
 }
 
 // ---- bsp -------------------------------------------------------------------------------------
-bsp::BlockTree phase_bsp(Ctx& c, const std::string& input_store, LayoutReport& report) {
+// The out-of-core BSP build journals its own units (bsp/out_of_core.hpp): this is the job's side
+// of it. Its partition files live in bsp.partitions/ and its output store's temporary is
+// bsp.store.partial, fixed names a later process finds.
+class BspJournal : public bsp::BuildJournal {
+ public:
+  explicit BspJournal(Ctx& c) : c_(c) {}
+  bool resume(const std::function<void(const std::string&)>& try_state) override {
+    return resume_phase(c_, "bsp", 3, [&](const std::string& blob, const JournalEntry& e) {
+      try_state(blob);
+      unit_ = e.unit + 1;
+    });
+  }
+  void checkpoint(const std::string& state) override { c_.journal->record("bsp", unit_++, state); }
+  void started(uint64_t from) override { c_.hooks.start("bsp", from); }
+  void step(uint64_t items) override { c_.hooks.step("bsp", items); }
+  void note(const std::string& text) override { c_.note(text); }
+
+ private:
+  Ctx& c_;
+  uint64_t unit_ = 0;
+};
+
+bsp::BlockTree phase_bsp(Ctx& c, const std::string& input_store, LayoutReport& report,
+                         PhaseReport& pr) {
   const std::string bsp_store = job_file(c.dir, "bsp.store");
-  const std::string tmp = job_file(c.dir, "tmp");
-  remove_path(bsp_store);
-  remove_path(tmp);
-  fileio::make_dirs(tmp);
+  const std::string parts = job_file(c.dir, "bsp.partitions");
+  remove_path(job_file(c.dir, "tmp"));  // the private temporaries of an older version
+  if (!c.journal) remove_path(bsp_store);
   bsp::BlockTree tree;
+  bsp::BuildStats st;
   {
     store::ReaderOptions ro;
     ro.cache_bytes = std::min<uint64_t>(c.plan.chunk_cache, 64ull << 20);
@@ -416,15 +439,25 @@ bsp::BlockTree phase_bsp(Ctx& c, const std::string& input_store, LayoutReport& r
     if (input.count() == 0) throw Error(input_store + ": the store holds no points");
     bsp::BlockParams bp;
     bp.block_points = c.params.block_points;
-    c.hooks.start("bsp", 0);
-    c.hooks.step("bsp", 0);
-    tree = bsp::build_blocks(input, bsp_store, bp,
-                             std::max(c.plan.bsp_buffers, bsp::min_memory_bytes(input, bp)), tmp);
+    const uint64_t memory = std::max(c.plan.bsp_buffers, bsp::min_memory_bytes(input, bp));
+    if (c.journal) {
+      BspJournal journal(c);
+      bsp::ResumeOptions ro2;
+      ro2.journal = &journal;
+      ro2.unit_points = std::max<uint64_t>(1, c.params.unit_points);
+      tree = bsp::build_blocks(input, bsp_store, bp, memory, parts, ro2, &st);
+    } else {
+      c.hooks.start("bsp", 0);
+      tree = bsp::build_blocks(input, bsp_store, bp, memory, job_file(c.dir, "tmp"), &st);
+    }
   }
   bsp::write_block_tree(tree, job_file(c.dir, "blocks.bin"));
-  remove_path(tmp);
+  remove_path(parts);
+  remove_path(job_file(c.dir, "tmp"));
   if (c.journal) c.journal->record_done("bsp");
-  c.hooks.step("bsp", 1);
+  c.hooks.step("bsp", st.items + 1);
+  pr.items = st.items;
+  pr.resumed_from = st.resumed_from_items;
   report.points = tree.points;
   report.blocks = tree.block_count();
   return tree;
@@ -1310,12 +1343,11 @@ RunReport run_job(const JobSpec& spec) {
       tree = bsp::read_block_tree(job_file(c.dir, "blocks.bin"));
     } else {
       const auto t0 = Clock::now();
-      tree = phase_bsp(c, input_store, rep.layout);
+      tree = phase_bsp(c, input_store, rep.layout, pr);
       pr.seconds = seconds_since(t0);
       rep.layout.seconds_bsp = pr.seconds;
       rep.layout.peak_private_bsp = sampler.peak();
     }
-    pr.items = 1;
     rep.layout.points = tree.points;
     rep.layout.blocks = tree.block_count();
   }

@@ -178,8 +178,8 @@ TEST(Resume, KilledAtRandomMomentsOfEveryPhaseGivesByteIdenticalOutput) {
         double redo = pending.items > from ? double(pending.items - from) : 0.0;
         if (phase == "records" || phase == "filter") redo *= points_per_patch;
         if (phase == "layout") redo *= 32768;
-        if (phase == "bsp") redo = double(points);  // the BSP build is one unit
-        else max_redo_points = std::max(max_redo_points, redo);
+        // (BSP items are points: of a streaming pass, or of an emitted block.)
+        max_redo_points = std::max(max_redo_points, redo);
         char line[200];
         std::snprintf(line, sizeof line,
                       "kill %d in %s after item %llu; the resume continued from %llu: redo "
@@ -191,8 +191,7 @@ TEST(Resume, KilledAtRandomMomentsOfEveryPhaseGivesByteIdenticalOutput) {
       }
     pending = Trace();
   };
-  // The kill points: for each phase, random items of it (sorted; the BSP build reports no
-  // items, so there the moment is a random fraction of its duration).
+  // The kill points: for each phase, random items of it (sorted).
   struct Target {
     std::string phase;
     uint64_t item = 0;
@@ -206,12 +205,8 @@ TEST(Resume, KilledAtRandomMomentsOfEveryPhaseGivesByteIdenticalOutput) {
     for (int k = 0; k < kills_per_phase; ++k) {
       Target x;
       x.phase = phase;
-      if (phase == "bsp") {
-        x.delay = std::uniform_real_distribution<double>(0.0, 0.9)(rng) * phase_seconds["bsp"];
-      } else {
-        const uint64_t n = phase == "import" ? points : totals[phase];
-        x.item = std::uniform_int_distribution<uint64_t>(1, std::max<uint64_t>(1, n - 1))(rng);
-      }
+      const uint64_t n = phase == "import" ? points : totals[phase];
+      x.item = std::uniform_int_distribution<uint64_t>(1, std::max<uint64_t>(1, n - 1))(rng);
       t.push_back(x);
     }
     std::sort(t.begin(), t.end(), [](const Target& a, const Target& b) {
@@ -588,8 +583,8 @@ TEST(Resume, RealDiskFullIsAClearErrorAndTheResumeCompletesAfterSpaceIsFreed) {
   EXPECT_EQ(slurp(out), slurp(ref));
 }
 
-// R2: whitebox kill points: every phase killed at its first, middle and last item (the BSP at
-// its start), one job all along; every point is reached and survived, and the output is
+// R2: whitebox kill points: every phase killed at its first, middle and last item, one job
+// all along; every point is reached and survived, and the output is
 // byte-identical.
 TEST(Resume, KilledAtTheFirstMiddleAndLastItemOfEveryPhase) {
   const uint64_t points = kSanitized ? 60000 : 200000;
@@ -602,10 +597,6 @@ TEST(Resume, KilledAtTheFirstMiddleAndLastItemOfEveryPhase) {
   for (const auto& p : report["phases"]) {
     const std::string name = p["phase"];
     const uint64_t n = name == "import" ? points : p["items"].get<uint64_t>();
-    if (name == "bsp") {
-      kill_points.push_back("bsp:0");
-      continue;
-    }
     for (uint64_t at : {uint64_t(1), std::max<uint64_t>(1, n / 2), std::max<uint64_t>(1, n - 1)})
       kill_points.push_back(name + ":" + std::to_string(at));
   }
@@ -621,4 +612,97 @@ TEST(Resume, KilledAtTheFirstMiddleAndLastItemOfEveryPhase) {
   std::printf("%zu kill points (first, middle, last item of each phase): %d reached and "
               "survived\n",
               kill_points.size(), survived);
+}
+
+// The BSP build out of core (--memory 16MiB on 400,000 points: streamed splits, partition
+// files, blocks from several partitions), killed at eight whitebox points spread over its
+// items, one job all along, then stopped by SIGTERM inside it: every kill point is reached,
+// each resume continues from the BSP's newest unit (the redo is measured: at most one unit,
+// a group of streamed splits of at most 3 passes, or unit-points points of partitions or
+// blocks plus a batch), and the final output is byte-identical.
+TEST(Resume, KilledInsideTheOutOfCoreBspAtSeveralUnits) {
+  const uint64_t points = kSanitized ? 120000 : 400000;
+  Fixture f = make_fixture("bspunits", points);
+  const std::vector<std::string> mem = {"--memory", "16MiB"};
+  const fs::path ref = f.dir / "ref.ply";
+  ASSERT_EQ(run_to_end(f, ref, f.dir / "ref.job", {},
+                       {"--memory", "16MiB", "--report", (f.dir / "ref.json").string()}),
+            0)
+      << slurp(f.dir / "log.txt");
+  const auto report = nlohmann::json::parse(slurp(f.dir / "ref.json"));
+  uint64_t total = 0;
+  for (const auto& p : report["phases"])
+    if (p["phase"] == "bsp") total = p["items"];
+  ASSERT_GT(total, 4 * points) << "the BSP did not run out of core (items = points handled)";
+  const fs::path out = f.dir / "out.ply", job = f.dir / "out.job", trace = f.dir / "trace",
+                 resume_log = f.dir / "resume.log";
+  const std::map<std::string, std::string> env = {{"SPECSTREAM_TRACE", trace.string()},
+                                                  {"SPECSTREAM_RESUME_LOG", resume_log.string()}};
+  auto last_bsp_start = [&] {
+    std::istringstream in(slurp(resume_log));
+    std::string phase;
+    uint64_t from = 0, last = 0;
+    while (in >> phase >> from)
+      if (phase == "bsp") last = from;
+    return last;
+  };
+  int reached = 0;
+  uint64_t max_redo = 0, killed_at = 0;
+  bool pending = false;
+  for (int k = 1; k <= 8; ++k) {
+    const uint64_t at = total * uint64_t(k) / 9;
+    auto e = env;
+    e["SPECSTREAM_KILL_AT"] = "bsp:" + std::to_string(at);
+    const int code = run_to_end(f, out, job, e, mem);
+    if (pending) {  // this run's start shows what the previous kill cost
+      const uint64_t from = last_bsp_start();
+      const uint64_t redo = killed_at > from ? killed_at - from : 0;
+      std::printf("  kill at bsp item %llu: resumed from %llu, redo %llu items (%.2f passes)\n",
+                  (unsigned long long)killed_at, (unsigned long long)from,
+                  (unsigned long long)redo, double(redo) / double(points));
+      max_redo = std::max(max_redo, redo);
+    }
+    EXPECT_EQ(code, 128 + SIGKILL) << "kill point bsp:" << at << " was never reached";
+    if (code != 128 + SIGKILL) break;
+    ++reached;
+    killed_at = read_trace(trace).items;
+    pending = true;
+  }
+  // SIGTERM inside the BSP: stops within a second, after journaling.
+  {
+    fs::remove(trace);
+    Child c(f.args(out, job, mem), {{"SPECSTREAM_TRACE", trace.string()},
+                                    {"SPECSTREAM_RESUME_LOG", resume_log.string()}},
+            f.dir / "log.txt");
+    while (c.running() && read_trace(trace).phase != "bsp")
+      std::this_thread::sleep_for(std::chrono::microseconds(200));
+    if (pending) {
+      const uint64_t from = last_bsp_start();
+      const uint64_t redo = killed_at > from ? killed_at - from : 0;
+      std::printf("  kill at bsp item %llu: resumed from %llu, redo %llu items (%.2f passes)\n",
+                  (unsigned long long)killed_at, (unsigned long long)from,
+                  (unsigned long long)redo, double(redo) / double(points));
+      max_redo = std::max(max_redo, redo);
+    }
+    const auto t0 = Clock::now();
+    c.signal(SIGTERM);
+    const int code = c.wait();
+    const double s = std::chrono::duration<double>(Clock::now() - t0).count();
+    if (code != 0) {
+      EXPECT_EQ(code, 128 + SIGTERM) << slurp(f.dir / "log.txt");
+      EXPECT_LT(s, kSanitized ? 3.0 : 1.0) << "took " << s << " s to stop";
+      std::printf("  SIGTERM inside the BSP at item %llu: exit %d after %.3f s\n",
+                  (unsigned long long)read_trace(trace).items, code, s);
+    }
+  }
+  ASSERT_EQ(run_to_end(f, out, job, {}, mem), 0) << slurp(f.dir / "log.txt");
+  EXPECT_EQ(slurp(out), slurp(ref));
+  EXPECT_EQ(reached, 8);
+  // One unit in flight at most: a group of streamed splits (histogram, refinements, split
+  // pass) is the largest.
+  EXPECT_LE(max_redo, 3 * points);
+  std::printf("8 kill points inside the BSP (%llu items = %.1f passes): %d reached, largest "
+              "redo %llu items (%.2f passes); output identical\n",
+              (unsigned long long)total, double(total) / double(points), reached,
+              (unsigned long long)max_redo, double(max_redo) / double(points));
 }
