@@ -87,10 +87,10 @@ for n in "${sizes[@]}"; do
     [ -f "$gen" ] || $ss -q generate --shape "$base" --points "$n" --noise "$noise" $extra \
       --seed 1 --out "$gen"
     [ -f "$in" ] || $ss -q normals "$gen" "$in" --keep-orientation --in-core
-    # --keep-orientation is ignored with --in-core (the signs come from propagation, which left
-    # 0.8% opposite to the exact normals on the 1 M torus, 11% on the 1 M terrain, 51% on the
-    # 4 M torus), so the signs are set here from GEN (PEERS_FIX_SIGNS=0 skips this, as in the
-    # first 1 M pass).
+    # Until --keep-orientation was honoured with --in-core, the signs came from propagation
+    # (0.8% opposite to the exact normals on the 1 M torus, 11% on the 1 M terrain, 51% on the
+    # 4 M torus); inputs made then are re-signed here from GEN (PEERS_FIX_SIGNS=0 skips this,
+    # as in the first 1 M pass). A newly made input is already signed like GEN.
     if [ "${PEERS_FIX_SIGNS:-1}" != 0 ] && [ ! -f "$in.signed" ]; then
       /usr/bin/python3 "$root/bench/peers/orient_like.py" "$in" "$gen" > "$in.signed"
     fi
