@@ -133,6 +133,7 @@ struct PowerState {
   std::vector<PlDirOp> pending;
   uint64_t saved_bytes = 0;     // memory held by copies (bounded: kSaveLimit)
   uint64_t unmodelled = 0;      // copies skipped because of the bound
+  uint64_t inferred_creates = 0;  // files first seen empty, counted as created (see pl_file)
   std::string last_description;
 };
 
@@ -204,6 +205,16 @@ PlFile* pl_file(PowerState& s, int fd, const std::string& norm) {
   f.dev = st.st_dev;
   f.ino = st.st_ino;
   f.durable_size = static_cast<uint64_t>(st.st_size);
+  if (st.st_size == 0) {
+    // First seen empty: almost surely just created by code that opens files itself (the
+    // journal, the BSP partitions). Its name is then as fragile as any other create's.
+    PlDirOp op;
+    op.kind = PKind::Create;
+    op.to = norm;
+    op.to_dir = parent_of(norm);
+    s.pending.push_back(std::move(op));
+    ++s.inferred_creates;
+  }
   return &(s.files[norm] = std::move(f));
 }
 
@@ -386,6 +397,7 @@ void pl_reset_locked(PowerState& s) {
   s.pending.clear();
   s.saved_bytes = 0;
   s.unmodelled = 0;
+  s.inferred_creates = 0;
 }
 
 // Counts one mutating operation; at the chosen one, loses power before it runs. Returns false
@@ -922,27 +934,36 @@ uint64_t file_size(const std::string& path) {
 }
 
 void make_dirs(const std::string& dir) {
-  if (power_armed()) [[unlikely]] {
-    // One mkdir at a time, so that each new directory is an operation of the model.
-    std::vector<std::string> missing;
-    for (std::string p = norm_path(dir);; p = parent_of(p)) {
-      struct stat st{};
-      if (::stat(p.c_str(), &st) == 0) break;
-      missing.push_back(p);
-      if (p == "/" || p == ".") break;
+  // A new directory's name lives in its parent: until the parent is fsynced, a power loss may
+  // take the directory, and everything later made durable inside it, away. So each directory
+  // created here is followed by an fsync of its parent (a directory that exists costs one stat).
+  std::vector<std::string> missing;
+  std::string p = dir.empty() ? "." : dir;
+  while (p.size() > 1 && p.back() == '/') p.pop_back();
+  for (;;) {
+    struct stat st{};
+    if (::stat(p.c_str(), &st) == 0) {
+      if (!S_ISDIR(st.st_mode)) throw IoError("create directory", dir, ENOTDIR);
+      break;
     }
-    for (auto it = missing.rbegin(); it != missing.rend(); ++it) {
-      PowerOp pl;
-      pl.begin_mkdir(*it);
-      if (::mkdir(it->c_str(), 0777) != 0 && errno != EEXIST)
-        throw IoError("create directory", *it, errno);
-      pl.done_mkdir();
-    }
-    return;
+    if (errno != ENOENT) throw IoError("create directory", dir, errno);
+    missing.push_back(p);
+    std::string up = parent_of(p);
+    while (up.size() > 1 && up.back() == '/') up.pop_back();
+    p.swap(up);
   }
-  std::error_code ec;
-  std::filesystem::create_directories(dir, ec);
-  if (ec) throw IoError("create directory", dir, ec.value());
+  for (auto it = missing.rbegin(); it != missing.rend(); ++it) {
+    {
+      std::optional<PowerOp> pl;
+      if (power_armed()) [[unlikely]] pl.emplace().begin_mkdir(norm_path(*it));
+      if (::mkdir(it->c_str(), 0777) != 0) {
+        if (errno != EEXIST) throw IoError("create directory", *it, errno);
+        continue;  // made meanwhile by another process or thread: its creator syncs it
+      }
+      if (pl) pl->done_mkdir();
+    }
+    fsync_dir(parent_of(*it));
+  }
 }
 
 // ---- streaming hash ------------------------------------------------------------------------

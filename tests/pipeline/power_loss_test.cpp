@@ -228,11 +228,13 @@ TEST(PowerLoss, SeededPowerLossesOverAWholeJobNeverGiveASilentlyWrongOutput) {
             0)
       << slurp(log);
   // One thread: the I/O operations come in the same order every run, so an operation number
-  // names the same moment in every mode.
+  // names the same moment in every mode. 16 MiB: the BSP is built out of core, through its
+  // journaled partition files.
   auto args = [&](const fs::path& out, const fs::path& job, bool quiet = true) {
-    std::vector<std::string> a = {"--threads", "1", "run", input.string(), out.string(), "--job",
-                                  job.string(), "--unit-points", "8192", "--block-points",
-                                  "4096"};
+    std::vector<std::string> a = {"--threads",    "1",    "run",     input.string(),
+                                  out.string(),   "--job", job.string(), "--unit-points",
+                                  "8192",         "--block-points", "4096", "--memory",
+                                  "16MiB"};
     if (quiet) a.insert(a.begin(), "-q");
     return a;
   };
@@ -259,7 +261,9 @@ TEST(PowerLoss, SeededPowerLossesOverAWholeJobNeverGiveASilentlyWrongOutput) {
     if (k != "ops") std::printf(" %s %llu", k.c_str(), static_cast<unsigned long long>(n));
   std::printf("\n");
 
-  // Crash points: one seeded operation in each of `crashes` equal slices of the run.
+  // Crash points: one seeded operation in each of `crashes` equal slices of the run (every
+  // operation once when `crashes` is at least the total).
+  crashes = int(std::min<uint64_t>(uint64_t(crashes), total));
   std::mt19937_64 rng(20261213);
   std::vector<uint64_t> at;
   for (int i = 0; i < crashes; ++i) {
@@ -272,10 +276,11 @@ TEST(PowerLoss, SeededPowerLossesOverAWholeJobNeverGiveASilentlyWrongOutput) {
     int crashed = 0, identical = 0, refused = 0, wrong = 0, not_reached = 0, started_over = 0;
     uint64_t journal_lines_lost = 0;  // against drop at the same operation
     int resumes_losing_lines = 0;
+    int found_missing = 0;  // resumes that found a checkpointed file missing and redid it
   };
   std::map<std::string, Tally> tally;
   std::map<std::string, int> hit_kinds;
-  std::vector<std::string> refusals;
+  std::vector<std::string> refusals, losing;
   for (uint64_t op : at) {
     size_t drop_lines = 0;
     for (size_t m = 0; m < modes.size(); ++m) {
@@ -308,12 +313,16 @@ TEST(PowerLoss, SeededPowerLossesOverAWholeJobNeverGiveASilentlyWrongOutput) {
       } else if (lines < drop_lines) {
         t.journal_lines_lost += drop_lines - lines;
         ++t.resumes_losing_lines;
+        const size_t e = crash_log.find("simulated power loss");
+        losing.push_back(spec + ": " + std::to_string(drop_lines - lines) + " line(s); " +
+                         (e == std::string::npos ? std::string("\n") : crash_log.substr(e)));
       }
       // The resume, without the model (and without -q: its notes say what it found).
       const int rc = run_cli(args(out, job, false), {}, log);
       const std::string resume_log = slurp(log);
       if (rc == 0) {
         if (resume_log.find("run (resumed)") == std::string::npos) ++t.started_over;
+        if (resume_log.find("is missing") != std::string::npos) ++t.found_missing;
         if (slurp(out) == ref) {
           ++t.identical;
         } else {
@@ -347,8 +356,10 @@ TEST(PowerLoss, SeededPowerLossesOverAWholeJobNeverGiveASilentlyWrongOutput) {
   for (const std::string& mode : modes) {
     const Tally& t = tally[mode];
     std::printf("  %-8s %3d power losses: %3d resumed to byte-identical output (%d of them "
-                "started the job over), %d refused with a clear message, %d silently wrong",
-                mode.c_str(), t.crashed, t.identical, t.started_over, t.refused, t.wrong);
+                "started the job over, %d redid a checkpointed file found missing), %d "
+                "refused with a clear message, %d silently wrong",
+                mode.c_str(), t.crashed, t.identical, t.started_over, t.found_missing, t.refused,
+                t.wrong);
     if (mode != "drop")
       std::printf("; %llu journal lines lost beyond drop's in %d",
                   static_cast<unsigned long long>(t.journal_lines_lost), t.resumes_losing_lines);
@@ -357,6 +368,9 @@ TEST(PowerLoss, SeededPowerLossesOverAWholeJobNeverGiveASilentlyWrongOutput) {
     wrong += t.wrong + t.not_reached;
   }
   for (const auto& r : refusals) std::printf("  refused: %s", r.c_str());
+  // Not a failure (the resume redoes the work) but worth seeing: journaled units a power loss
+  // took away beyond what dropping un-fsynced data alone takes (names not yet durable).
+  for (const auto& l : losing) std::printf("  journal lines lost: %s", l.c_str());
   std::printf("%d simulated power losses in %.1f s: %d passed, %d failed\n", all, seconds,
               all - wrong, wrong);
   EXPECT_EQ(wrong, 0);

@@ -68,9 +68,11 @@ uint64_t op_count(Op op);
 //   Unrename  as Drop, and the directory operations not yet made durable are undone, newest
 //             first: created files and directories vanish, renames go back (a replaced file
 //             returns with its durable bytes), unlinked files return.
-// What existed before the process first touched it counts as durable. Files created or
-// removed by code that bypasses this interface (::open, std::filesystem::remove) are only
-// seen through their writes. Armed from the environment:
+// What existed before the process first touched it counts as durable, except a file first
+// seen empty: that one counts as just created (code that opens files itself, such as the job
+// journal, is seen only through its writes and fsyncs). Removals that bypass this interface
+// (std::filesystem::remove) are not seen: such files never come back. Armed from the
+// environment:
 //   SPECSTREAM_POWER_LOSS=<op>:<drop|tear|unrename>:<seed>   lose power at mutating op <op>
 //   SPECSTREAM_POWER_LOSS=count:<file>    only count; at exit write "ops N" and one
 //                                          "<kind> N" line per kind to <file>
@@ -110,7 +112,8 @@ void rename_file(const std::string& from, const std::string& to);
 uint64_t file_size(const std::string& path);
 // The whole content of a (small) file: job files, checkpoints, manifests.
 std::string read_file(const std::string& path);
-// Creates `dir` and its parents if needed; throws IoError if it cannot.
+// Creates `dir` and its parents if needed, and fsyncs the parent of each directory it creates
+// (so the new names survive a power loss); throws IoError if it cannot.
 void make_dirs(const std::string& dir);
 
 // ---- streaming checksum ------------------------------------------------------------------
