@@ -246,8 +246,10 @@ class RecWriter {
             const fileio::StreamingHash* prefix_hash = nullptr)
       : path_(std::move(path)), buf_(buffer), cap_(capacity) {
     const int trunc = keep_bytes == 0 ? O_TRUNC : 0;
-    fd_ = ::open(path_.c_str(), O_WRONLY | O_CREAT | trunc | O_CLOEXEC, 0600);
-    if (fd_ < 0) throw IoError("create", path_, errno);
+    fd_ = fileio::open_for_write(path_, trunc, 0600);
+    // The file's name must be durable before a journaled unit names it (an fsync of the file
+    // alone does not make its directory entry durable); a few partition files per pass.
+    if (keep_bytes == 0) fileio::fsync_dir(std::filesystem::path(path_).parent_path().string());
     if (keep_bytes > 0) {
       fileio::truncate_fd(fd_, keep_bytes, path_);
       if (::lseek(fd_, off_t(keep_bytes), SEEK_SET) < 0) {

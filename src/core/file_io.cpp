@@ -803,6 +803,23 @@ std::string read_file(const std::string& path) {
   return out;
 }
 
+int open_for_write(const std::string& path, int flags, unsigned mode) {
+  std::optional<PowerOp> pl;
+  if (power_armed()) [[unlikely]] {
+    // A create (or a truncation of what was there) is a directory or content change the
+    // model must see; reopening an existing file to append is neither.
+    struct stat st{};
+    if ((flags & O_TRUNC) || ::stat(path.c_str(), &st) != 0) pl.emplace().begin_create(path);
+  }
+  int fd;
+  do {
+    fd = ::open(path.c_str(), O_WRONLY | O_CREAT | O_CLOEXEC | flags, static_cast<mode_t>(mode));
+  } while (fd < 0 && errno == EINTR);
+  if (fd < 0) throw IoError("create", path, errno);
+  if (pl) pl->done_create(fd);
+  return fd;
+}
+
 int open_for_read(const std::string& path) {
   if (int e = fault_check(Op::Open)) throw IoError("open", path, e);
   int fd;

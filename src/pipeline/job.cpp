@@ -214,8 +214,12 @@ Journal::Journal(std::string job_dir) : dir_(std::move(job_dir)) {
   if (fs::exists(path_)) text = fileio::read_file(path_);
   parse(text);
   const uint64_t good = good_bytes_;
-  fd_ = ::open(path_.c_str(), O_WRONLY | O_CREAT | O_CLOEXEC, 0644);
-  if (fd_ < 0) throw IoError("open", path_, errno);
+  const bool created = !fs::exists(path_);
+  fd_ = fileio::open_for_write(path_, 0, 0644);
+  // A new journal's name must be durable before any line in it counts: without this the
+  // name became durable only with the next rename in the job directory (the end of the
+  // import), and a power loss before that lost the journal and the work it recorded.
+  if (created) fileio::fsync_dir(dir_);
   if (good < text.size()) {
     // Cut the damaged tail so new lines follow the last good one.
     if (::ftruncate(fd_, static_cast<off_t>(good)) != 0) throw IoError("truncate", path_, errno);

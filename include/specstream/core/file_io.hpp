@@ -99,6 +99,11 @@ std::string last_power_loss();
 
 // ---- thin checked wrappers (retry EINTR, loop short writes, throw IoError) ---------------
 int open_for_read(const std::string& path);  // refuses directories with a clear error
+// Opens `path` for writing, creating it if needed (open(2) with O_WRONLY | O_CREAT | O_CLOEXEC
+// | `flags`, e.g. O_TRUNC), for code that keeps its own descriptor (the job journal, the BSP
+// partitions): the power-loss model then sees the create when it happens, so a following
+// fsync_dir() of the parent makes it durable in the model too. Throws IoError("create").
+int open_for_write(const std::string& path, int flags, unsigned mode = 0644);
 void close_fd(int fd);
 size_t read_some(int fd, void* dst, size_t n, const std::string& path);  // 0 = EOF
 void write_all(int fd, const void* src, size_t n, const std::string& path);
