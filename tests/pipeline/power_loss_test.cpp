@@ -20,6 +20,7 @@
 #include <random>
 #include <sstream>
 
+#include "../e2e/e2e_support.hpp"
 #include "specstream/core/file_io.hpp"
 
 namespace fs = std::filesystem;
@@ -27,27 +28,9 @@ namespace fio = specstream::fileio;
 
 namespace {
 
-#if defined(__SANITIZE_ADDRESS__)
-constexpr bool kSanitized = true;
-#elif defined(__has_feature)
-#if __has_feature(address_sanitizer)
-constexpr bool kSanitized = true;
-#else
-constexpr bool kSanitized = false;
-#endif
-#else
-constexpr bool kSanitized = false;
-#endif
-
-std::string slurp(const fs::path& p) {
-  std::ifstream in(p, std::ios::binary);
-  return std::string((std::istreambuf_iterator<char>(in)), std::istreambuf_iterator<char>());
-}
-
-void spit(const fs::path& p, const std::string& s) {
-  std::ofstream out(p, std::ios::binary | std::ios::trunc);
-  out << s;
-}
+using e2e::kSanitized;
+using e2e::slurp;
+using e2e::spit;
 
 // A scratch directory; on tmpfs when there is one (fsync costs nothing there, and the model
 // does not need a real one: it decides what survives).

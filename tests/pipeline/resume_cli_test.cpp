@@ -24,22 +24,8 @@ using Clock = std::chrono::steady_clock;
 
 namespace {
 
-#if defined(__SANITIZE_ADDRESS__)
-constexpr bool kSanitized = true;
-#elif defined(__has_feature)
-#if __has_feature(address_sanitizer)
-constexpr bool kSanitized = true;
-#else
-constexpr bool kSanitized = false;
-#endif
-#else
-constexpr bool kSanitized = false;
-#endif
-
-std::string slurp(const fs::path& p) {
-  std::ifstream in(p, std::ios::binary);
-  return std::string((std::istreambuf_iterator<char>(in)), std::istreambuf_iterator<char>());
-}
+using e2e::kSanitized;
+using e2e::slurp;
 
 
 // A child `specstream` with extra environment variables; output goes to `log`.
@@ -345,10 +331,7 @@ TEST(Resume, EveryInjectedIoFailureIsAClearErrorAndTheResumeCompletesIdentically
 
 namespace {
 
-void spit(const fs::path& p, const std::string& s) {
-  std::ofstream out(p, std::ios::binary | std::ios::trunc);
-  out << s;
-}
+using e2e::spit;
 
 void flip_bit(const fs::path& p, uint64_t offset) {
   std::string b = slurp(p);
