@@ -33,15 +33,34 @@ struct Contribution {
   double weight;
 };
 
+// (A zero weight leaves position and normal unset: callers skip such contributions.)
 inline Contribution evaluate(const PatchSurface& s, const Eigen::Vector3d& q) {
   const Eigen::Vector3d uvh = s.frame.to_local(q);
-  double dhdu = 0, dhdv = 0;
-  const double h = s.height.sample(uvh.x(), uvh.y(), &dhdu, &dhdv);
   Contribution c;
-  c.position = s.frame.to_world(uvh.x(), uvh.y(), h);
-  c.normal = s.frame.normal_to_world(dhdu, dhdv);
   c.weight = s.extended.contains(uvh.x(), uvh.y()) ? std::max(0.0, s.weight.sample(uvh.x(), uvh.y()))
                                                     : 0.0;
+  if (c.weight <= 0) return c;
+  double dhdu = 0, dhdv = 0;
+  const double h = s.height.sample(uvh.x(), uvh.y(), &dhdu, &dhdv);
+  c.position = s.frame.to_world(uvh.x(), uvh.y(), h);
+  c.normal = s.frame.normal_to_world(dhdu, dhdv);
+  return c;
+}
+
+// One patch's surface point and weight only (no slopes, no normal): what the refit's stencil
+// needs, at the cost of a third of evaluate's. The position is computed exactly as evaluate
+// computes it.
+struct PositionContribution {
+  Eigen::Vector3d position;
+  double weight;
+};
+
+inline PositionContribution evaluate_position(const PatchSurface& s, const Eigen::Vector3d& q) {
+  const Eigen::Vector3d uvh = s.frame.to_local(q);
+  PositionContribution c;
+  c.weight = s.extended.contains(uvh.x(), uvh.y()) ? std::max(0.0, s.weight.sample(uvh.x(), uvh.y()))
+                                                    : 0.0;
+  if (c.weight > 0) c.position = s.frame.to_world(uvh.x(), uvh.y(), s.height.sample(uvh.x(), uvh.y()));
   return c;
 }
 
@@ -55,7 +74,7 @@ Eigen::Vector3d blended_position_at(const PatchSurface& home,
   Eigen::Vector3d sum = w_home * q_home;
   double wsum = w_home;
   for (const PatchSurface* o : others) {
-    Contribution c = evaluate(*o, q_home);
+    PositionContribution c = evaluate_position(*o, q_home);
     if (c.weight <= 0) continue;
     sum += c.weight * c.position;
     wsum += c.weight;
@@ -96,29 +115,36 @@ void BlendWeightBuilder::build(std::span<const Eigen::Vector2d> interior_uv,
   make_kernel(0.5 * wu / weight.du, kernel_u_);
   make_kernel(0.5 * wv / weight.dv, kernel_v_);
   const int ku = static_cast<int>(kernel_u_.size() / 2), kv = static_cast<int>(kernel_v_.size() / 2);
-  tmp_.assign(mask_.size(), 0.f);
-  for (int j = 0; j < nv; ++j)
-    for (int i = 0; i < nu; ++i) {
-      double s = 0;
-      for (int t = -ku; t <= ku; ++t) {
-        const int ii = i + t;
-        if (ii >= 0 && ii < nu) s += kernel_u_[t + ku] * mask_[size_t(j) * nu + ii];
-      }
-      tmp_[size_t(j) * nu + i] = static_cast<float>(s);
+  // Each output sums its taps in ascending order, as a plain per-cell loop would, but the loops
+  // run tap by tap over whole rows (no bounds test inside, so they vectorise across cells).
+  tmp_.resize(mask_.size());
+  acc_.resize(size_t(nu));
+  for (int j = 0; j < nv; ++j) {
+    std::fill(acc_.begin(), acc_.end(), 0.0);
+    const float* row = mask_.data() + size_t(j) * nu;
+    for (int t = -ku; t <= ku; ++t) {
+      const float k = kernel_u_[t + ku];
+      const int lo = std::max(0, -t), hi = std::min(nu, nu - t);
+      for (int i = lo; i < hi; ++i) acc_[i] += k * row[i + t];
     }
-  for (int j = 0; j < nv; ++j)
+    for (int i = 0; i < nu; ++i) tmp_[size_t(j) * nu + i] = static_cast<float>(acc_[i]);
+  }
+  for (int j = 0; j < nv; ++j) {
+    std::fill(acc_.begin(), acc_.end(), 0.0);
+    for (int t = std::max(-kv, -j); t <= std::min(kv, nv - 1 - j); ++t) {
+      const float k = kernel_v_[t + kv];
+      const float* row = tmp_.data() + size_t(j + t) * nu;
+      for (int i = 0; i < nu; ++i) acc_[i] += k * row[i];
+    }
+    // Taper: zero at the rim of the extended box, one from half the overlap inwards.
+    const double dv_rim = std::min(weight.node_v(j) - extended.v0, extended.v1 - weight.node_v(j));
+    const double taper_v = smoothstep(dv_rim / (0.5 * wv));
     for (int i = 0; i < nu; ++i) {
-      double s = 0;
-      for (int t = -kv; t <= kv; ++t) {
-        const int jj = j + t;
-        if (jj >= 0 && jj < nv) s += kernel_v_[t + kv] * tmp_[size_t(jj) * nu + i];
-      }
-      // Taper: zero at the rim of the extended box, one from half the overlap inwards.
       const double du_rim = std::min(weight.node_u(i) - extended.u0, extended.u1 - weight.node_u(i));
-      const double dv_rim = std::min(weight.node_v(j) - extended.v0, extended.v1 - weight.node_v(j));
-      const double taper = smoothstep(du_rim / (0.5 * wu)) * smoothstep(dv_rim / (0.5 * wv));
-      weight.at(i, j) = static_cast<float>(s * taper);
+      const double taper = smoothstep(du_rim / (0.5 * wu)) * taper_v;
+      weight.at(i, j) = static_cast<float>(acc_[i] * taper);
     }
+  }
 }
 
 BlendedPoint blend_point(const Eigen::Vector3d& x, const PatchSurface& home,

@@ -35,6 +35,7 @@ namespace specstream::pipeline {
 namespace fs = std::filesystem;
 using detail::Clock;
 using detail::ordered_stream;
+using detail::range_spans;
 using detail::read_range;
 using detail::seconds_since;
 
@@ -820,6 +821,15 @@ void phase_records(Ctx& c, const LayoutState& st, LayoutReport& report, PhaseRep
     c.journal->record("records", unit++, w.finish());
   };
   tbb::enumerable_thread_specific<PatchScratch> scratch;
+  // Per-thread buffers of the gather, reused from patch to patch (no per-patch allocation).
+  struct RecordScratch {
+    std::vector<Point> interior;
+    std::vector<std::shared_ptr<const store::DecodedChunk>> held;
+    std::vector<std::span<const Point>> spans;
+    std::vector<uint64_t> span_first;
+    std::vector<uint32_t> picked;
+  };
+  tbb::enumerable_thread_specific<RecordScratch> record_scratch;
   struct Made {
     uint32_t id = 0;
     layout::PatchRecord record;
@@ -833,21 +843,24 @@ void phase_records(Ctx& c, const LayoutState& st, LayoutReport& report, PhaseRep
         auto m = std::make_shared<Made>();
         m->id = id;
         const PatchSummary& s = patches[id];
-        std::vector<Point> interior, candidates;
-        std::vector<uint64_t> candidate_ids;
-        read_range(pts, s.begin, s.count, interior);
-        for (uint32_t nb : s.neighbours) {
-          const size_t before = candidates.size();
-          read_range(pts, patches[nb].begin, patches[nb].count, candidates);
-          for (size_t k = before; k < candidates.size(); ++k)
-            candidate_ids.push_back(patches[nb].begin + (k - before));
-        }
+        RecordScratch& rs = record_scratch.local();
+        rs.interior.clear();
+        read_range(pts, s.begin, s.count, rs.interior);
+        // The neighbours' points are not copied: the candidates are spans into the decoded
+        // chunks (held until the fit is done), each with the store index of its first point.
+        rs.held.clear();
+        rs.spans.clear();
+        rs.span_first.clear();
+        for (uint32_t nb : s.neighbours)
+          range_spans(pts, patches[nb].begin, patches[nb].count, rs.held, rs.spans,
+                      rs.span_first);
         PreparedPatch prep;
-        std::vector<uint32_t> picked;
+        std::vector<uint32_t>& picked = rs.picked;
         layout::PatchRecord& r = m->record;
         PatchScratch& sc = scratch.local();
-        fit_patch(interior, s.cone, candidates, c.params.spectral, sc, prep, r.grid, picked);
-        build_blend_weights(interior, prep, c.params.spectral, {r.grid.nu, r.grid.nv}, sc,
+        fit_patch(rs.interior, s.cone, std::span<const std::span<const Point>>(rs.spans),
+                  c.params.spectral, sc, prep, r.grid, picked);
+        build_blend_weights(rs.interior, prep, c.params.spectral, {r.grid.nu, r.grid.nv}, sc,
                             r.weight);
         r.id = id;
         r.frame = prep.frame;
@@ -858,7 +871,16 @@ void phase_records(Ctx& c, const LayoutState& st, LayoutReport& report, PhaseRep
         r.sda_rms = prep.sda_rms;
         r.interior_ranges = {{s.begin, s.count}};
         r.overlap_ids.reserve(picked.size());
-        for (uint32_t k : picked) r.overlap_ids.push_back(candidate_ids[k]);
+        {
+          // picked is ascending over the concatenated spans: walk them alongside.
+          size_t span = 0;
+          uint64_t span_start = 0;  // index in the concatenation of spans[span]'s first point
+          for (uint32_t k : picked) {
+            while (k >= span_start + rs.spans[span].size()) span_start += rs.spans[span++].size();
+            r.overlap_ids.push_back(rs.span_first[span] + (k - span_start));
+          }
+        }
+        rs.held.clear();
         r.neighbours = s.neighbours;
         return m;
       },

@@ -13,6 +13,7 @@
 #include <list>
 #include <memory>
 #include <mutex>
+#include <span>
 #include <thread>
 #include <unordered_map>
 #include <vector>
@@ -77,6 +78,26 @@ inline void read_range(const store::StoreReader& s, uint64_t begin, uint64_t cou
     const uint64_t stop = std::min<uint64_t>(end, first + chunk->points.size());
     out.insert(out.end(), chunk->points.begin() + (i - first),
                chunk->points.begin() + (stop - first));
+    i = stop;
+  }
+}
+
+// The points [begin, begin + count) of a store as spans into its decoded chunks, appended to
+// `spans` (with the store index of each span's first point in `first`); the chunks are kept
+// alive in `held` for as long as the spans are used.
+inline void range_spans(const store::StoreReader& s, uint64_t begin, uint64_t count,
+                        std::vector<std::shared_ptr<const store::DecodedChunk>>& held,
+                        std::vector<std::span<const Point>>& spans, std::vector<uint64_t>& first) {
+  const uint64_t per = s.chunk_points();
+  uint64_t i = begin;
+  const uint64_t end = begin + count;
+  while (i < end) {
+    auto chunk = s.chunk(i / per);
+    const uint64_t f = chunk->first_point;
+    const uint64_t stop = std::min<uint64_t>(end, f + chunk->points.size());
+    spans.emplace_back(chunk->points.data() + (i - f), size_t(stop - i));
+    first.push_back(i);
+    held.push_back(std::move(chunk));
     i = stop;
   }
 }

@@ -8,26 +8,6 @@
 
 namespace specstream::sda {
 
-Eigen::Vector3d PatchFrame::to_local(const Eigen::Vector3d& world) const {
-  const Eigen::Vector3d d = world - origin;
-  return {d.dot(axis_u), d.dot(axis_v), d.dot(axis_n)};
-}
-
-Eigen::Vector3d PatchFrame::to_world(double u, double v, double h) const {
-  return origin + u * axis_u + v * axis_v + h * axis_n;
-}
-
-Eigen::Vector3d PatchFrame::direction_to_local(const Eigen::Vector3d& d) const {
-  return {d.dot(axis_u), d.dot(axis_v), d.dot(axis_n)};
-}
-
-Eigen::Vector3d PatchFrame::normal_to_world(double dhdu, double dhdv) const {
-  // The surface (u, v, h(u, v)) has tangents (1, 0, h_u) and (0, 1, h_v); their cross product
-  // is (-h_u, -h_v, 1), pointing to the +axis_n side like the patch's normals.
-  Eigen::Vector3d n = -dhdu * axis_u - dhdv * axis_v + axis_n;
-  return n.normalized();
-}
-
 namespace {
 
 double cross(const Eigen::Vector2d& o, const Eigen::Vector2d& a, const Eigen::Vector2d& b) {

@@ -16,39 +16,6 @@ void HeightGrid::set_geometry(const Rect2& box, GridSize size) {
   h.assign(size_t(nu) * size_t(nv), 0.0f);
 }
 
-namespace {
-
-// Continuous node index of coordinate t on an axis of n cell-centred nodes, clamped to the node
-// hull, split into a cell index (so that i and i + 1 are nodes) and a fraction in [0, 1].
-inline void locate(double t, double t0, double dt, int n, int& i, double& f) {
-  double x = (t - t0) / dt - 0.5;
-  if (!(x > 0)) x = 0;  // also catches NaN
-  if (x > n - 1) x = n - 1;
-  if (n < 2) {
-    i = 0;
-    f = 0;
-    return;
-  }
-  i = std::min(int(x), n - 2);
-  f = x - i;
-}
-
-}  // namespace
-
-double HeightGrid::sample(double u, double v, double* dhdu, double* dhdv) const {
-  int i, j;
-  double fx, fy;
-  locate(u, u0, du, nu, i, fx);
-  locate(v, v0, dv, nv, j, fy);
-  const int i1 = std::min(i + 1, nu - 1), j1 = std::min(j + 1, nv - 1);
-  const double h00 = at(i, j), h10 = at(i1, j), h01 = at(i, j1), h11 = at(i1, j1);
-  const double a = h00 + fx * (h10 - h00);
-  const double b = h01 + fx * (h11 - h01);
-  if (dhdu) *dhdu = nu < 2 ? 0.0 : ((1 - fy) * (h10 - h00) + fy * (h11 - h01)) / du;
-  if (dhdv) *dhdv = nv < 2 ? 0.0 : (b - a) / dv;
-  return a + fy * (b - a);
-}
-
 // The pull filter: a coarse cell I (cell-centred, covering fine cells 2I and 2I+1) gathers fine
 // cells 2I-1 .. 2I+2 with the linear B-spline (tent) weights at their distances 1.5, 0.5, 0.5,
 // 1.5 fine cells from its centre: 1/4, 3/4, 3/4, 1/4 — the 4x4 tent of cell-centred halving.
@@ -85,8 +52,8 @@ void SdaSolver::fit(std::span<const Eigen::Vector3d> uvh, HeightGrid& grid) {
     if (!s.allFinite()) continue;
     int i, j;
     double fx, fy;
-    locate(s.x(), grid.u0, grid.du, nu, i, fx);
-    locate(s.y(), grid.v0, grid.dv, nv, j, fy);
+    HeightGrid::locate(s.x(), grid.u0, grid.du, nu, i, fx);
+    HeightGrid::locate(s.y(), grid.v0, grid.dv, nv, j, fy);
     const int i1 = std::min(i + 1, nu - 1), j1 = std::min(j + 1, nv - 1);
     const double h = s.z();
     const double w00 = (1 - fx) * (1 - fy), w10 = fx * (1 - fy), w01 = (1 - fx) * fy,

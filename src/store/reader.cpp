@@ -10,6 +10,7 @@
 #include <boost/interprocess/mapped_region.hpp>
 #include <filesystem>
 #include <list>
+#include <memory>
 #include <mutex>
 #include <unordered_map>
 
@@ -51,7 +52,38 @@ std::vector<uint8_t> read_whole(const std::string& path, uint64_t limit) {
 
 }  // namespace
 
+// Decoded chunks handed back by their last holder, kept for the next miss: a chunk's points
+// (a few hundred KiB) are then neither allocated, zero-filled nor faulted in again, which was a
+// tenth of the time of a phase that gathers patches at random places. Shared with the deleter
+// of every chunk handed out, so a chunk may outlive its reader.
+struct ChunkPool {
+  static constexpr size_t kMaxFree = 8;
+  std::mutex mutex;
+  std::vector<std::unique_ptr<DecodedChunk>> free;
+
+  std::unique_ptr<DecodedChunk> take(uint64_t points) {
+    {
+      std::lock_guard lock(mutex);
+      for (size_t k = free.size(); k-- > 0;)
+        if (free[k]->points.size() == points) {
+          std::unique_ptr<DecodedChunk> d = std::move(free[k]);
+          free.erase(free.begin() + std::ptrdiff_t(k));
+          return d;
+        }
+    }
+    auto d = std::make_unique<DecodedChunk>();
+    d->points.resize(points);
+    return d;
+  }
+  void give_back(DecodedChunk* d) {
+    std::unique_ptr<DecodedChunk> owned(d);
+    std::lock_guard lock(mutex);
+    if (free.size() < kMaxFree) free.push_back(std::move(owned));
+  }
+};
+
 struct StoreReader::Impl {
+  std::shared_ptr<ChunkPool> pool = std::make_shared<ChunkPool>();
   std::string dir, manifest_path, points_path;
   format::Manifest manifest;
   uint64_t compressed_total = 0;
@@ -172,13 +204,15 @@ std::shared_ptr<const DecodedChunk> StoreReader::chunk(uint64_t i) const {
     }
     ++m.stats.misses;
   }
-  auto decoded = std::make_shared<DecodedChunk>();
+  std::unique_ptr<DecodedChunk> decoded = m.pool->take(c.point_count);
   decoded->id = i;
   decoded->first_point = c.first_point;
-  decoded->points.resize(c.point_count);
   thread_local std::vector<uint8_t> raw;
-  m.decode(i, raw, decoded->points.data());
-  std::shared_ptr<const DecodedChunk> result = std::move(decoded);
+  m.decode(i, raw, decoded->points.data());  // (every persisted field of every point is written)
+  std::shared_ptr<const DecodedChunk> result(
+      decoded.release(), [pool = m.pool](const DecodedChunk* d) {
+        pool->give_back(const_cast<DecodedChunk*>(d));
+      });
 
   const uint64_t bytes = result->bytes();
   std::lock_guard lock(m.mutex);

@@ -44,6 +44,7 @@ class BlendWeightBuilder {
 
  private:
   std::vector<float> mask_, tmp_;
+  std::vector<double> acc_;
   std::vector<float> kernel_u_, kernel_v_;
 };
 

@@ -11,6 +11,7 @@
 #include <Eigen/Core>
 #include <Eigen/Geometry>
 
+#include <algorithm>
 #include <cstddef>
 #include <span>
 #include <vector>
@@ -25,12 +26,25 @@ struct PatchFrame {
   Eigen::Vector3d axis_v = Eigen::Vector3d::UnitY();
   Eigen::Vector3d axis_n = Eigen::Vector3d::UnitZ();
 
-  Eigen::Vector3d to_local(const Eigen::Vector3d& world) const;  // (u, v, h)
-  Eigen::Vector3d to_world(double u, double v, double h) const;
-  // Unit normal (world) of the height field with slopes dh/du, dh/dv at a point.
-  Eigen::Vector3d normal_to_world(double dhdu, double dhdv) const;
+  // (Inline: the blend and the overlap gather call these several times per point.)
+  Eigen::Vector3d to_local(const Eigen::Vector3d& world) const {  // (u, v, h)
+    const Eigen::Vector3d d = world - origin;
+    return {d.dot(axis_u), d.dot(axis_v), d.dot(axis_n)};
+  }
+  Eigen::Vector3d to_world(double u, double v, double h) const {
+    return origin + u * axis_u + v * axis_v + h * axis_n;
+  }
+  // Unit normal (world) of the height field with slopes dh/du, dh/dv at a point. The surface
+  // (u, v, h(u, v)) has tangents (1, 0, h_u) and (0, 1, h_v); their cross product is
+  // (-h_u, -h_v, 1), pointing to the +axis_n side like the patch's normals.
+  Eigen::Vector3d normal_to_world(double dhdu, double dhdv) const {
+    Eigen::Vector3d n = -dhdu * axis_u - dhdv * axis_v + axis_n;
+    return n.normalized();
+  }
   // A world direction expressed in the local axes (no translation).
-  Eigen::Vector3d direction_to_local(const Eigen::Vector3d& world_dir) const;
+  Eigen::Vector3d direction_to_local(const Eigen::Vector3d& d) const {
+    return {d.dot(axis_u), d.dot(axis_v), d.dot(axis_n)};
+  }
 };
 
 // Axis-aligned rectangle in (u, v).
@@ -98,7 +112,34 @@ struct HeightGrid {
   // other axis). (u, v) outside the node hull [node_u(0), node_u(nu-1)] x [...] is clamped onto
   // it, so the height extends constantly beyond the outer nodes and the slopes are those of the
   // nearest cell. Requires nu, nv >= 2.
-  double sample(double u, double v, double* dhdu = nullptr, double* dhdv = nullptr) const;
+  double sample(double u, double v, double* dhdu = nullptr, double* dhdv = nullptr) const {
+    int i, j;
+    double fx, fy;
+    locate(u, u0, du, nu, i, fx);
+    locate(v, v0, dv, nv, j, fy);
+    const int i1 = std::min(i + 1, nu - 1), j1 = std::min(j + 1, nv - 1);
+    const double h00 = at(i, j), h10 = at(i1, j), h01 = at(i, j1), h11 = at(i1, j1);
+    const double a = h00 + fx * (h10 - h00);
+    const double b = h01 + fx * (h11 - h01);
+    if (dhdu) *dhdu = nu < 2 ? 0.0 : ((1 - fy) * (h10 - h00) + fy * (h11 - h01)) / du;
+    if (dhdv) *dhdv = nv < 2 ? 0.0 : (b - a) / dv;
+    return a + fy * (b - a);
+  }
+
+  // Continuous node index of coordinate t on an axis of n cell-centred nodes, clamped to the
+  // node hull, split into a cell index (so that i and i + 1 are nodes) and a fraction in [0, 1].
+  static void locate(double t, double t0, double dt, int n, int& i, double& f) {
+    double x = (t - t0) / dt - 0.5;
+    if (!(x > 0)) x = 0;  // also catches NaN
+    if (x > n - 1) x = n - 1;
+    if (n < 2) {
+      i = 0;
+      f = 0;
+      return;
+    }
+    i = std::min(int(x), n - 2);
+    f = x - i;
+  }
 };
 
 // Scattered data approximation (linear B-spline splat, pull, push) of local (u, v, h) samples
