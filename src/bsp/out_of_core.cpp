@@ -20,6 +20,7 @@
 #include <tbb/parallel_for.h>
 #include <tbb/parallel_invoke.h>
 #include <tbb/task_arena.h>
+#include <tbb/task_group.h>
 #include <time.h>
 
 #include <algorithm>
@@ -28,7 +29,9 @@
 #include <cmath>
 #include <filesystem>
 #include <limits>
+#include <cstddef>
 #include <memory>
+#include <type_traits>
 
 #include "specstream/bsp/bsp_tree.hpp"
 #include "specstream/core/blob.hpp"
@@ -46,6 +49,7 @@ struct Rec {
   uint64_t idx;  // index of the point in the input store: the tie-breaker of every split
 };
 static_assert(sizeof(Rec) == 56, "temporary record layout");
+static_assert(std::is_trivially_copyable_v<Rec>, "records are read and written as bytes");
 
 struct Key {
   double x;
@@ -430,9 +434,18 @@ class Builder {
     }
     resumed_from = items_;
     if (journaled_) ro_.journal->started(items_);
+    auto t = std::chrono::steady_clock::now();
+    auto lap = [&t](double& into) {
+      const auto now = std::chrono::steady_clock::now();
+      into += std::chrono::duration<double>(now - t).count();
+      t = now;
+    };
     if (stage_ == kSplit) split_stage();
+    lap(stats.seconds_split);
     if (stage_ == kDistribute) distribute_stage();
+    lap(stats.seconds_distribute);
     if (stage_ == kEmit) emit_stage();
+    lap(stats.seconds_emit);
     // kCommitted: the output store is complete; the caller reads its boxes back.
     remove_buckets(dfs_.size());
   }
@@ -1186,9 +1199,15 @@ class Builder {
   // made again).
   void distribute_pass(size_t first, size_t G, uint64_t from, bool units) {
     const uint64_t workers = std::max<uint32_t>(1, budget_.workers);
-    const size_t batch = size_t(2 * workers);
-    std::vector<std::vector<Point>> pts(batch);
-    std::vector<std::vector<uint32_t>> where(batch);
+    // Two half batches (the decode buffers the budget holds for 2 * workers chunks): while
+    // this thread appends one to the partition files (serial: buffered writes, hashing), the
+    // arena decodes the next and finds its points' nodes. The appends keep their order, so
+    // the files are the same bytes as with one batch at a time.
+    const size_t batch = size_t(workers);
+    std::vector<std::vector<Point>> pts[2] = {std::vector<std::vector<Point>>(batch),
+                                              std::vector<std::vector<Point>>(batch)};
+    std::vector<std::vector<uint32_t>> where[2] = {std::vector<std::vector<uint32_t>>(batch),
+                                                   std::vector<std::vector<uint32_t>>(batch)};
     const size_t cap = std::max<size_t>(64, budget_.io_bytes / G / sizeof(Rec));
     std::vector<Rec> buffers(G * cap);
     std::vector<std::unique_ptr<RecWriter>> w(G);
@@ -1212,25 +1231,41 @@ class Builder {
     const uint64_t unit = std::max<uint64_t>(1, ro_.unit_points) * std::max<uint64_t>(1, G / 8);
     uint64_t since = 0;
     stats_points_read_ += chunk_first(chunks) - chunk_first(from);
+    auto decode = [&](uint64_t c0, int set) {
+      const size_t m = size_t(std::min<uint64_t>(batch, chunks - c0));
+      tbb::parallel_for(size_t(0), m, [&](size_t k) {
+        in_.decode_chunk(c0 + k, pts[set][k]);
+        stats_bytes_read_.fetch_add(in_.chunk_info(c0 + k).compressed_size);
+        const uint64_t first_point = in_.chunk_info(c0 + k).first_point;
+        where[set][k].resize(pts[set][k].size());
+        for (size_t i = 0; i < pts[set][k].size(); ++i)
+          where[set][k][i] = descend(pts[set][k][i], first_point + i);
+      });
+    };
+    if (from < chunks) arena_.execute([&] { decode(from, 0); });
+    int cur = 0;
+    tbb::task_group ahead;
     for (uint64_t c0 = from; c0 < chunks; c0 += batch) {
       const size_t m = size_t(std::min<uint64_t>(batch, chunks - c0));
-      arena_.execute([&] {
-        tbb::parallel_for(size_t(0), m, [&](size_t k) {
-          in_.decode_chunk(c0 + k, pts[k]);
-          stats_bytes_read_.fetch_add(in_.chunk_info(c0 + k).compressed_size);
+      const uint64_t next = c0 + batch;
+      const int other = 1 - cur;
+      if (next < chunks) arena_.execute([&] { ahead.run([&, next, other] { decode(next, other); }); });
+      try {
+        for (size_t k = 0; k < m; ++k) {
           const uint64_t first_point = in_.chunk_info(c0 + k).first_point;
-          where[k].resize(pts[k].size());
-          for (size_t i = 0; i < pts[k].size(); ++i)
-            where[k][i] = descend(pts[k][i], first_point + i);
-        });
-      });
-      for (size_t k = 0; k < m; ++k) {
-        const uint64_t first_point = in_.chunk_info(c0 + k).first_point;
-        for (size_t i = 0; i < pts[k].size(); ++i) {
-          const int32_t s = slot[where[k][i]];
-          if (s >= 0) w[size_t(s)]->push(Rec{pts[k][i], first_point + i});
+          const std::vector<Point>& P = pts[cur][k];
+          const std::vector<uint32_t>& W = where[cur][k];
+          for (size_t i = 0; i < P.size(); ++i) {
+            const int32_t s = slot[W[i]];
+            if (s >= 0) w[size_t(s)]->push(Rec{P[i], first_point + i});
+          }
         }
+      } catch (...) {
+        arena_.execute([&] { ahead.wait(); });
+        throw;
       }
+      arena_.execute([&] { ahead.wait(); });  // (rethrows a decode's error)
+      cur = 1 - cur;
       if (!units) continue;
       const uint64_t done = chunk_first(c0 + m) - chunk_first(c0);
       items_ += done;
@@ -1342,7 +1377,7 @@ class Builder {
   void load_terminal(const Terminal& t) {
     const OpenNode& d = open_[t.open];
     reserve_core(d.count);
-    core_.resize(d.count);
+    core_.resize(d.count);  // (no fill: every record is read or made below)
     if (open_.size() == 1) {
       Rec* recs = core_.data();
       chunk_pass([&](const Point* p, size_t m, uint64_t first) {
@@ -1362,7 +1397,16 @@ class Builder {
         const int fd = fileio::open_for_read(path);
         try {
           (void)::posix_fadvise(fd, 0, 0, POSIX_FADV_SEQUENTIAL);
-          fileio::pread_all(fd, core_.data(), bytes, 0, path);
+          // In pieces on every worker: copying hundreds of MiB out of the page cache (and
+          // faulting the core area in) on one thread left the other cores idle.
+          constexpr uint64_t kPiece = 8ull << 20;
+          auto* dst = reinterpret_cast<char*>(core_.data());
+          arena_.execute([&] {
+            tbb::parallel_for(uint64_t(0), (bytes + kPiece - 1) / kPiece, [&](uint64_t k) {
+              const uint64_t off = k * kPiece;
+              fileio::pread_all(fd, dst + off, size_t(std::min(kPiece, bytes - off)), off, path);
+            });
+          });
         } catch (...) {
           fileio::close_fd(fd);
           throw;
@@ -1430,10 +1474,36 @@ class Builder {
   void reserve_core(uint64_t n) {
     if (n <= core_.capacity()) return;
     acct_.sub(core_.capacity() * sizeof(Rec));
-    std::vector<Rec>().swap(core_);
     core_.reserve(n);
     acct_.add(core_.capacity() * sizeof(Rec));
   }
+
+  // Records' storage that is never zero-filled: a terminal's records are read over it at
+  // once, and filling hundreds of MiB first (and faulting every page in for it) was a third
+  // of the time the build spent loading terminals. Rec is an implicit-lifetime aggregate of
+  // trivially copyable fields, so bytes read into the storage are its records.
+  class CoreArea {
+   public:
+    void reserve(uint64_t n) {
+      if (n <= cap_) return;
+      mem_.reset();
+      mem_.reset(new std::byte[n * sizeof(Rec)]);  // default-initialised: no fill
+      cap_ = n;
+      n_ = 0;
+    }
+    void resize(uint64_t n) {
+      if (n > cap_) throw Error("internal: core area of " + std::to_string(cap_) +
+                                " records asked for " + std::to_string(n));
+      n_ = n;
+    }
+    Rec* data() { return reinterpret_cast<Rec*>(mem_.get()); }
+    uint64_t size() const { return n_; }
+    uint64_t capacity() const { return cap_; }
+
+   private:
+    std::unique_ptr<std::byte[]> mem_;
+    uint64_t cap_ = 0, n_ = 0;
+  };
 
   // ---- in core ---------------------------------------------------------------------------
   // Node `id` (box set) holds recs[0, n) (recs[0] is store position `base`). The shape of its
@@ -1512,7 +1582,7 @@ class Builder {
   tbb::task_arena arena_;
   std::vector<OpenNode> open_;
   std::vector<int32_t> slot_;
-  std::vector<Rec> core_;
+  CoreArea core_;
   std::vector<BlockScratch> scratch_;
   // The state a checkpoint records.
   Stage stage_ = kSplit;

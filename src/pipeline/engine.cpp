@@ -66,14 +66,20 @@ void remove_path(const std::string& p) {
   fs::remove_all(p, ec);
 }
 
-// Temporaries a killed process left (the default "<name>.tmp.<pid>" names); the job lock is
+// Temporaries a killed process left (the default "<name>.tmp.<pid>" names), anywhere in the
+// job directory (checkpoints in ckpt/, layout summaries, store manifests); the job lock is
 // held, so no live process owns them.
-void remove_stale_temporaries(const std::string& dir) {
+uint64_t remove_stale_temporaries(const std::string& dir) {
   std::error_code ec;
   std::vector<fs::path> stale;
-  for (auto& e : fs::directory_iterator(dir, ec))
-    if (e.path().filename().string().find(".tmp.") != std::string::npos) stale.push_back(e.path());
+  for (auto it = fs::recursive_directory_iterator(dir, ec); !ec && it != fs::end(it);
+       it.increment(ec))
+    if (it->path().filename().string().find(".tmp.") != std::string::npos) {
+      stale.push_back(it->path());
+      if (it->is_directory(ec)) it.disable_recursion_pending();
+    }
   for (auto& p : stale) fs::remove_all(p, ec);
+  return stale.size();
 }
 
 // A leaf patch of a patch that lies near its block's border: its box and its neighbour margin
@@ -461,6 +467,9 @@ bsp::BlockTree phase_bsp(Ctx& c, const std::string& input_store, LayoutReport& r
   pr.resumed_from = st.resumed_from_items;
   report.points = tree.points;
   report.blocks = tree.block_count();
+  report.seconds_bsp_split = st.seconds_split;
+  report.seconds_bsp_distribute = st.seconds_distribute;
+  report.seconds_bsp_blocks = st.seconds_emit;
   return tree;
 }
 
@@ -1235,7 +1244,9 @@ RunReport run_job(const JobSpec& spec) {
     clear_job_dir(spec.job_dir);  // leftovers of a job that never got as far as job.json
     write_file_atomic(job_json_path, wanted.dump(2) + "\n");
   }
-  remove_stale_temporaries(spec.job_dir);
+  if (const uint64_t n = remove_stale_temporaries(spec.job_dir))
+    rep.notes.push_back("removed " + std::to_string(n) +
+                        " temporary file(s) a killed run left in the job directory");
 
   Journal journal(spec.job_dir);
   if (journal.dropped_lines())

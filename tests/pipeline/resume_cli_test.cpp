@@ -468,6 +468,34 @@ TEST(Resume, RefusesAnotherJobsDirectoryAndSaysWhatDiffers) {
   EXPECT_TRUE(fs::exists(f.dir / "precious" / "thesis.tex"));
 }
 
+// A killed process leaves its AtomicFile temporaries ("<name>.tmp.<pid>") wherever it was
+// writing: the checkpoints in ckpt/, the layout summaries, store manifests. The next run (it
+// holds the job lock, so no live process owns them) removes them everywhere in the job
+// directory, says so, and the output is still the uninterrupted run's.
+TEST(Resume, StaleTemporariesAnywhereInTheJobAreRemoved) {
+  Fixture f = make_fixture("stale", 80000);
+  const fs::path ref = f.dir / "ref.ply", out = f.dir / "out.ply", job = f.dir / "out.job";
+  ASSERT_EQ(run_to_end(f, ref, f.dir / "ref.job"), 0);
+  ASSERT_EQ(run_to_end(f, out, job, {{"SPECSTREAM_KILL_AT", "layout:1"}}), 128 + SIGKILL);
+  const std::vector<fs::path> stale = {job / "ckpt" / "layout-000000.bin.tmp.4242",
+                                       job / "layout" / "summary-000001.bin.tmp.4242",
+                                       job / "input.store" / "manifest.tmp.4243",
+                                       job / "job.json.tmp.4244"};
+  for (const auto& p : stale) {
+    ASSERT_TRUE(fs::is_directory(p.parent_path())) << p;
+    spit(p, "half a checkpoint");
+  }
+  std::vector<std::string> loud = f.args(out, job);
+  loud.erase(loud.begin());  // without -q: the note is the evidence
+  Child c(loud, {}, f.dir / "resume.txt");
+  ASSERT_EQ(c.wait(), 0) << slurp(f.dir / "resume.txt");
+  for (const auto& p : stale) EXPECT_FALSE(fs::exists(p)) << p;
+  EXPECT_NE(slurp(f.dir / "resume.txt").find("removed 4 temporary file(s) a killed run left"),
+            std::string::npos)
+      << slurp(f.dir / "resume.txt");
+  EXPECT_EQ(slurp(out), slurp(ref));
+}
+
 // R13 / R14: SIGINT / SIGTERM end a run within 2 s with exit 130 / 143 after journaling; the resume is
 // identical. A second process on a job that is in use is refused with the holder's pid.
 TEST(Resume, SigintStopsCleanlyAndASecondProcessIsRefused) {

@@ -66,7 +66,11 @@ CommandRegistration reg("layout", 40, [](CLI::App& app) {
       j["patches"] = r.patches;
       j["cross_block_neighbour_pairs"] = r.cross_block_pairs;
       j["overlap_points"] = r.overlap_points;
-      j["seconds"] = {{"bsp", r.seconds_bsp},           {"clustering", r.seconds_clustering},
+      j["seconds"] = {{"bsp", r.seconds_bsp},
+                      {"bsp_streamed_splits", r.seconds_bsp_split},
+                      {"bsp_distribution", r.seconds_bsp_distribute},
+                      {"bsp_blocks", r.seconds_bsp_blocks},
+                      {"clustering", r.seconds_clustering},
                       {"patch_merging", r.seconds_merging}, {"neighbours", r.seconds_neighbours},
                       {"sda_and_records", r.seconds_records}, {"total", r.seconds_total}};
       j["points_per_second"] = r.points / r.seconds_total;

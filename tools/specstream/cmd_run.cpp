@@ -46,6 +46,9 @@ nlohmann::ordered_json report_json(const RunOptions& o, const pipeline::JobSpec&
   j["patches"] = r.layout.patches;
   j["cross_block_neighbour_pairs"] = r.layout.cross_block_pairs;
   j["seconds"] = {{"bsp", r.layout.seconds_bsp},
+                  {"bsp_streamed_splits", r.layout.seconds_bsp_split},
+                  {"bsp_distribution", r.layout.seconds_bsp_distribute},
+                  {"bsp_blocks", r.layout.seconds_bsp_blocks},
                   {"clustering", r.layout.seconds_clustering},
                   {"patch_merging", r.layout.seconds_merging},
                   {"neighbours", r.layout.seconds_neighbours},

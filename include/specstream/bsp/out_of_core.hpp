@@ -38,6 +38,9 @@ namespace specstream::bsp {
 struct BuildStats {
   double seconds = 0;
   double cpu_seconds = 0;  // CPU time of the whole process (all threads) during the build
+  // Wall seconds of the three stages in this run: the streamed splits, the distribution into
+  // partition files, the blocks (load, split in core, order, append).
+  double seconds_split = 0, seconds_distribute = 0, seconds_emit = 0;
   // Sequential passes over the data: points read (input store + temporary files, every pass)
   // divided by the point count, rounded up. An in-core build reads the input once (1) plus
   // the output read-back that computes the final boxes (1).

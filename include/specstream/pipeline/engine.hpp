@@ -32,7 +32,9 @@ struct EngineParams {
   uint64_t memory = 1ull << 30;    // budget for private memory (bytes)
   // Points per journaled unit of a resumable run (import, records and output units; layout
   // units are whole blocks, at least one). Checkpoint spacing only: never changes the output.
-  uint64_t unit_points = 1ull << 18;
+  // (1 M: every unit costs a few fsyncs in the serial writers, about 7 % of a 20 M point run at
+  // a quarter of this; a kill then redoes at most about a second of work.)
+  uint64_t unit_points = 1ull << 20;
 };
 
 // How the budget is shared out.
@@ -51,6 +53,9 @@ struct LayoutReport {
   uint64_t overlap_points = 0;
   double seconds_bsp = 0, seconds_clustering = 0, seconds_merging = 0, seconds_neighbours = 0,
          seconds_records = 0, seconds_total = 0;
+  // The BSP phase's stages (wall seconds in this run): streamed splits, distribution into the
+  // partition files, the blocks (load, split in core, order, append).
+  double seconds_bsp_split = 0, seconds_bsp_distribute = 0, seconds_bsp_blocks = 0;
   uint64_t peak_private = 0;  // largest RssAnon seen while it ran (bytes)
   uint64_t peak_private_bsp = 0, peak_private_clustering = 0;  // the same, up to those phases
   uint64_t disk_bytes = 0;    // size of the job directory
