@@ -301,10 +301,13 @@ for i, r in enumerate(runs):
 
 per = {}
 for k in kills: per.setdefault(k['phase'], []).append(k)
-one_unit = {'import': '262,144 points', 'bsp': '262,144 points written (out of core); the '
-            'build (in core)', 'layout': '4 blocks', 'records': f'~{262144 / pts_per_patch:.0f} '
-            'patches (262,144 points)', 'filter': f'~{262144 / pts_per_patch:.0f} patches '
-            '(262,144 points)'}
+# The engine's default --unit-points (the soak's runs use the default).
+U = int(os.environ.get('UNIT_POINTS', '1048576'))
+one_unit = {'import': f'{U:,} points', 'bsp': f'{U:,} points written (out of core; x G/8 '
+            'with G > 8 partition files), a group of streamed splits (<= 3 passes); the build '
+            '(in core)', 'layout': f'{max(1, U // 65536)} blocks',
+            'records': f'~{U / pts_per_patch:.0f} patches ({U:,} points)',
+            'filter': f'~{U / pts_per_patch:.0f} patches ({U:,} points)'}
 rows = ["| phase | kills | of them compound | max redo | median redo | max redo (points) | "
         "one unit | lost, max / median (s, est.) |", "|---|---:|---:|---:|---:|---:|---|---:|"]
 for ph in order:
@@ -390,9 +393,9 @@ doc = ["# Crash soak (issue 6, reliability plan R1)", "",
        "kill (the whole run if none; the monitor polls the trace every 10 ms) plus the redo "
        "x the reference's seconds per item. Units: "
        "import points; bsp points handled (a point read by a pass or emitted; a BSP built in "
-       "core is one unit); layout BSP blocks (65,536 points; one unit is 4 blocks); records "
-       f"and filter patches (about {pts_per_patch:.0f} points each; a unit ends at the first "
-       "patch crossing a multiple of 262,144 points).", "",
+       f"core is one unit); layout BSP blocks (65,536 points; one unit is {max(1, U // 65536)} "
+       f"blocks); records and filter patches (about {pts_per_patch:.0f} points each; a unit "
+       f"ends at the first patch crossing a multiple of {U:,} points).", "",
        summary, "", per_table, "",
        "<details><summary>Every kill</summary>", "", "\n".join(kill_rows), "", "</details>", ""]
 os.makedirs(os.path.dirname(doc_path) or '.', exist_ok=True)

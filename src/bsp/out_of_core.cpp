@@ -1680,6 +1680,9 @@ BlockTree build_blocks(const store::StoreReader& input, const std::string& outpu
     st.bytes_read = b.stats.bytes_read + b.stats_bytes_read_.load();
     st.out_of_core_nodes = b.stats.out_of_core_nodes;
     st.refine_passes = b.stats.refine_passes;
+    st.seconds_split = b.stats.seconds_split;
+    st.seconds_distribute = b.stats.seconds_distribute;
+    st.seconds_emit = b.stats.seconds_emit;
     st.peak_buffer_bytes = b.acct_.peak;
     st.resumed_from_items = b.resumed_from;
     st.items = b.items();

@@ -169,6 +169,15 @@ TEST(EngineReport, StagesPatchStatisticsAndErrorEstimates) {
   const auto b = nlohmann::json::parse(file_text(dir / "b.json"));
   for (const char* stage : {"read", "dft", "spectral_and_inverse_dft", "reconstruction", "write"})
     EXPECT_GT(b["filter_stages_cpu_seconds"][stage].get<double>(), 0.0) << stage;
+  // The BSP phase's stages: in core at this size (no streamed split, no partition files), and
+  // together no longer than the phase.
+  const auto& sec = b["seconds"];
+  EXPECT_GT(sec["bsp_blocks"].get<double>(), 0.0);
+  EXPECT_GE(sec["bsp_streamed_splits"].get<double>(), 0.0);
+  EXPECT_GE(sec["bsp_distribution"].get<double>(), 0.0);
+  EXPECT_LE(sec["bsp_streamed_splits"].get<double>() + sec["bsp_distribution"].get<double>() +
+                sec["bsp_blocks"].get<double>(),
+            sec["bsp"].get<double>());
   const auto& pp = b["patch_points"];
   EXPECT_GE(pp["min"].get<uint32_t>(), 1u);
   EXPECT_LE(pp["min"].get<uint32_t>(), pp["median"].get<uint32_t>());
