@@ -1,8 +1,10 @@
 // `specstream subsample IN OUT`: error-controlled Fourier subsampling (and upsampling) of a
-// point set with normals held in memory; voxel-grid and random subsampling as baselines.
+// point set with normals held in memory; voxel-grid and random subsampling as baselines. On a
+// laid-out job directory it runs out of core, streaming patch by patch within --memory.
 #include <chrono>
 #include <cmath>
 #include <cstdio>
+#include <filesystem>
 
 #include "command.hpp"
 #include "specstream/core/error.hpp"
@@ -10,6 +12,7 @@
 #include "specstream/core/units.hpp"
 #include "specstream/geom/box.hpp"
 #include "specstream/resample/baselines.hpp"
+#include "specstream/resample/job_resampler.hpp"
 #include "specstream/resample/model_resampler.hpp"
 #include "support.hpp"
 
@@ -18,7 +21,7 @@ namespace {
 
 struct SubsampleOptions {
   std::string input, output, report;
-  std::string max_error, keep_power, target_points, method = "spectral";
+  std::string max_error, keep_power, target_points, method = "spectral", memory;
   double factor = 0, max_interval = 8, min_interval = 1;
   bool ascii = false, strict = false, no_measure = false;
   uint32_t leaf_min = 25, leaf_max = 100, max_patch_points = 4000;
@@ -79,6 +82,110 @@ uint64_t parse_target(const std::string& text, uint64_t input_count) {
   return n;
 }
 
+// A directory holding a job (made by `layout --job` or `run --job`), whether or not its patch
+// records are there yet (the driver says what is missing).
+bool looks_like_job(const std::string& path) {
+  namespace fs = std::filesystem;
+  if (!fs::is_directory(path)) return false;
+  for (const char* f : {"layout.json", "job.json", "patches.rec", "points.store"})
+    if (fs::exists(fs::path(path) / f)) return true;
+  return false;
+}
+
+// A laid-out job: the out-of-core driver, streaming, in bounded memory.
+void run_job_subsample(const SubsampleOptions& o) {
+  using Clock = std::chrono::steady_clock;
+  const auto t_start = Clock::now();
+  if (o.method != "spectral")
+    throw UsageError("--method " + o.method + " works on a point file or store, not on a job "
+                     "directory");
+  if (!o.target_points.empty())
+    throw UsageError("--target-points needs the whole model in memory; give --max-error or "
+                     "--keep-power with a job directory");
+  resample::JobResampleOptions jo;
+  pipeline::EngineParams engine;
+  apply_memory_option(o.memory, engine);
+  jo.memory = engine.memory;
+  jo.ascii = o.ascii;
+  jo.measure = !o.no_measure;
+  const double diag = resample::job_diagonal(o.input);
+  jo.rate.max_error = parse_error_bound(o.max_error, diag);
+  jo.rate.keep_power = parse_fraction(o.keep_power, "--keep-power");
+  jo.rate.factor = o.factor;
+  jo.rate.max_interval = o.max_interval;
+  jo.rate.min_interval = o.min_interval;
+  if (jo.rate.max_error <= 0 && jo.rate.keep_power <= 0 && jo.rate.factor <= 0)
+    jo.rate.keep_power = 0.98;
+  const resample::JobResampleStats st = resample::resample_job(o.input, o.output, jo);
+  const double n_in = double(std::max<uint64_t>(1, st.points_in));
+  char line[768];
+  char mline[160] = "measured error: not measured (--no-measure)";
+  if (jo.measure)
+    std::snprintf(mline, sizeof mline,
+                  "measured (input points to the output surface): RMS %.4g, max %.4g",
+                  st.measured_error_rms, st.measured_error_max);
+  std::snprintf(
+      line, sizeof line,
+      "subsample (job, out of core): %llu -> %llu points (%.2f%%), %u patches (%u band-limited)\n"
+      "  signal power kept %.2f%%; Parseval estimate: max %.4g, RMS %.4g; %s\n"
+      "  interval %.4g .. %.4g (mean %.4g); rates %.2fs, output %.2fs; peak private memory %s "
+      "(budget %s)",
+      (unsigned long long)st.points_in, (unsigned long long)st.points_out,
+      100.0 * st.points_out / n_in, st.patches, st.filtered_patches, 100 * st.signal_power_kept,
+      st.estimated_error_max, st.estimated_error_rms, mline, st.interval_min, st.interval_max,
+      st.interval_mean, st.seconds_rates, st.seconds_output, format_bytes(st.peak_private).c_str(),
+      format_bytes(jo.memory).c_str());
+  note(line);
+  if (o.report.empty()) return;
+  nlohmann::ordered_json r;
+  r["command"] = "subsample";
+  r["version"] = SPECSTREAM_VERSION;
+  r["job"] = o.input;
+  r["input"] = o.input;
+  r["output"] = o.output;
+  r["method"] = "spectral";
+  r["out_of_core"] = true;
+  r["points_in"] = st.points_in;
+  r["points_out"] = st.points_out;
+  r["ratio"] = double(st.points_out) / n_in;
+  r["patches"] = st.patches;
+  r["band_limited_patches"] = st.filtered_patches;
+  r["diagonal"] = diag;
+  r["max_error"] = st.max_error;
+  r["max_error_relative_to_diagonal"] = diag > 0 ? st.max_error / diag : 0;
+  r["keep_power"] = st.keep_power;
+  r["factor"] = st.factor;
+  r["signal_power_kept"] = st.signal_power_kept;
+  r["estimated_error"] = {{"what", "Parseval RMS of the band limiting over each patch grid"},
+                          {"max", st.estimated_error_max},
+                          {"rms", st.estimated_error_rms}};
+  if (jo.measure)
+    r["measured_error"] = {
+        {"what", "distance of every input point to the output surface (the blended "
+                 "band-limited surface the samples lie on), along its normal"},
+        {"rms", st.measured_error_rms},
+        {"max", st.measured_error_max},
+        {"rms_relative_to_diagonal", diag > 0 ? st.measured_error_rms / diag : 0}};
+  r["interval"] = {{"min", st.interval_min}, {"mean", st.interval_mean},
+                   {"max", st.interval_max}};
+  r["refitted_normals"] = st.refitted_normals;
+  r["surfaces_computed"] = st.surfaces_computed;
+  r["seconds"] = {{"rates", st.seconds_rates},
+                  {"output", st.seconds_output},
+                  {"placement", st.times.placement},
+                  {"evaluation", st.times.evaluation},
+                  {"measurement", st.times.measurement},
+                  {"resample", st.seconds},
+                  {"total", std::chrono::duration<double>(Clock::now() - t_start).count()}};
+  r["peak_private_memory_bytes"] = st.peak_private;
+  r["peak_memory_bytes"] = read_memory_use().peak_rss;
+  r["memory_budget_bytes"] = jo.memory;
+  r["parameters"] = {{"max_interval_spacings", o.max_interval},
+                     {"min_interval_spacings", o.min_interval},
+                     {"threads", global_options().threads}};
+  write_report(o.report, r);
+}
+
 void run_subsample(const SubsampleOptions& o) {
   ThreadLimit threads;
   using Clock = std::chrono::steady_clock;
@@ -93,6 +200,7 @@ void run_subsample(const SubsampleOptions& o) {
                      "--max-error or --keep-power");
   if (o.method != "spectral" && o.target_points.empty() && !(o.factor > 0 && o.factor <= 1))
     throw UsageError("--method " + o.method + " needs --target-points, or --factor <= 1");
+  if (looks_like_job(o.input)) return run_job_subsample(o);
 
   auto t0 = Clock::now();
   LoadedCloud cloud = load_points(o.input, o.strict);
@@ -255,7 +363,9 @@ CommandRegistration reg("subsample", 60, [](CLI::App& app) {
   auto o = std::make_shared<SubsampleOptions>();
   auto* sub = app.add_subcommand(
       "subsample", "Error-controlled Fourier subsampling (or upsampling) of a point set");
-  sub->add_option("input", o->input, "Input point file (.ply .xyz .pts .off) or store")->required();
+  sub->add_option("input", o->input,
+                  "Input point file (.ply .xyz .pts .off), store, or laid-out job directory")
+      ->required();
   sub->add_option("output", o->output, "Output point file (.ply or .xyz)")->required();
   sub->add_option("--max-error", o->max_error,
                   "Bound on each patch's Parseval RMS error of the band limiting: model units, "
@@ -283,6 +393,9 @@ CommandRegistration reg("subsample", 60, [](CLI::App& app) {
       ->capture_default_str();
   sub->add_option("--seed", o->seed, "Seed of --method random")->capture_default_str();
   sub->add_option("--report", o->report, "Write a JSON run report here");
+  sub->add_option("--memory", o->memory,
+                  "Job directory only: memory budget for caches and patches in flight, e.g. "
+                  "512MiB (default 1GiB)");
   sub->add_flag("--no-measure", o->no_measure,
                 "Skip measuring the input points against the output surface");
   sub->add_flag("--ascii", o->ascii, "Write ASCII PLY");
@@ -311,7 +424,10 @@ CommandRegistration reg("subsample", 60, [](CLI::App& app) {
       "  specstream subsample scan.ply small.ply --keep-power 98% --report r.json\n"
       "  specstream subsample scan.ply small.ply --target-points 10%\n"
       "  specstream subsample scan.ply dense.ply --factor 4\n"
-      "  specstream subsample scan.ply vox.ply --method voxel --target-points 300k");
+      "  specstream subsample scan.ply vox.ply --method voxel --target-points 300k\n"
+      "  specstream subsample scan.job small.ply --keep-power 98% --memory 512MiB\n"
+      "A job directory (from `specstream layout` or `run --job`) is resampled out of core on\n"
+      "its persisted layout; the layout options are then ignored.");
   sub->callback([o] { run_subsample(*o); });
 });
 
