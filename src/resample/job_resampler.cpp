@@ -226,7 +226,8 @@ class Job {
 struct RateMsg {
   uint32_t id = 0;
   PatchRate rate;
-  double nodes = 0;
+  SpectrumProfile profile;
+  double nodes = 0, area = 0, spacing = 0, sda_rms = 0;
   uint64_t interior = 0;
 };
 
@@ -247,14 +248,21 @@ double job_diagonal(const std::string& job_dir) {
   return pts.bounds().diagonal();
 }
 
+uint64_t job_point_count(const std::string& job_dir) {
+  require_records(job_dir);
+  store::StoreReader pts(job_file(job_dir, "points.store"));
+  return pts.count();
+}
+
 JobResampleStats resample_job(const std::string& job_dir, const std::string& output,
                               const JobResampleOptions& options) {
   const auto t_start = Clock::now();
   pipeline::detail::PeakSampler sampler;
   require_records(job_dir);
   const RateParams rp = options.rate;
-  if (!(rp.max_error > 0) && !(rp.keep_power > 0) && !(rp.factor > 0))
-    throw UsageError("resample_job: give a max error, a kept power or a factor");
+  if (!(rp.max_error > 0) && !(rp.keep_power > 0) && !(rp.factor > 0) &&
+      options.target_points == 0)
+    throw UsageError("resample_job: give a max error, a kept power, a factor or a target count");
   Job job(job_dir, options.memory);
   const auto& records = job.records();
   const uint32_t np = records.count();
@@ -268,72 +276,170 @@ JobResampleStats resample_job(const std::string& job_dir, const std::string& out
 
   // ---- Pass 1: rates. The claimed area of a patch (the same lattice test as the in-memory
   // driver, with unit rates: claims never depend on rates) gives its surface spacing; its
-  // spectrum's profile and its SDA error give the rest.
+  // spectrum's profile and its SDA error give the rest. Without a count target only the rate
+  // is kept per patch; a target search keeps the profiles too (a few hundred bytes a patch).
+  const bool search = options.target_points > 0;
   auto t0 = Clock::now();
   std::vector<PatchRate> rates(np);
-  std::vector<double> nodes(np, 0);
+  std::vector<double> nodes(np, 0), spacing(np, 0), area_of(np, 0), sda_rms(np, 0);
   std::vector<uint64_t> interior(np, 0);
-  {
-    pipeline::detail::LruCache<Surfaces> geometry(job.plan().surface_cache);
-    pipeline::detail::ordered_stream<RateMsg>(
-        0, np, in_flight,
-        [&](uint32_t id) {
-          auto m = std::make_shared<RateMsg>();
-          m->id = id;
-          layout::PatchRecord r;
-          records.read(id, r);
-          SpectrumProfile profile;
-          // The home's own entry is made here (its profile comes with it), so that it is
-          // computed once even when cached.
-          auto home = job.make(r, nullptr, &profile);
-          geometry.get(id, [&] { return home; }, surfaces_bytes);
-          std::vector<std::shared_ptr<const Surfaces>> nbs;
-          nbs.reserve(r.neighbours.size());
-          for (uint32_t nb : r.neighbours)
-            nbs.push_back(geometry.get(
-                nb,
-                [&] {
-                  layout::PatchRecord q;
-                  records.read(nb, q);
-                  return job.make(q, nullptr, nullptr);
-                },
-                surfaces_bytes));
-          Scratch& s = scratch.local();
-          job.load_seen(r, s);
-          const std::vector<double> unit(nbs.size(), 1.0);
-          const PatchSampling ctx = job.sampling(r, *home, nbs, unit, 1.0, 1.0, false, s);
-          const blend::PatchSurface& g = home->geometry;
-          const uint64_t n = r.interior_count();
-          const double h = std::max(g.spacing, 1e-300);
-          const int nu = std::clamp(static_cast<int>(std::ceil(g.extended.width() / h)), 1, 8192);
-          const int nv = std::clamp(static_cast<int>(std::ceil(g.extended.height() / h)), 1, 8192);
-          const double hu = g.extended.width() / nu, hv = g.extended.height() / nv;
-          double area = 0;
-          for (int j = 0; j < nv; ++j)
-            for (int i = 0; i < nu; ++i) {
-              const double u = g.extended.u0 + (i + 0.5) * hu;
-              const double v = g.extended.v0 + (j + 0.5) * hv;
-              const SiteCover c = evaluate_cover(ctx, u, v, {});
-              if (c.claimed && site_supported(ctx, c)) area += c.area_factor;
-            }
-          area *= hu * hv;
-          const double fallback = g.spacing * g.spacing * double(n);
-          if (!(area > 0.05 * fallback)) area = fallback;
-          const double spacing = std::sqrt(area / double(std::max<uint64_t>(1, n)));
-          m->rate = choose_rate(profile, spacing, rp, r.sda_rms);
-          m->nodes = profile.nodes;
-          m->interior = n;
-          return m;
+  std::vector<SpectrumProfile> profiles(search ? np : 0);
+  // Smoothed geometry surfaces, shared by pass 1 and the count passes of a search.
+  auto geometry =
+      std::make_unique<pipeline::detail::LruCache<Surfaces>>(job.plan().surface_cache);
+  auto geometry_of = [&](uint32_t nb) {
+    return geometry->get(
+        nb,
+        [&] {
+          layout::PatchRecord q;
+          records.read(nb, q);
+          return job.make(q, nullptr, nullptr);
         },
-        [&](const RateMsg& m) {
-          rates[m.id] = m.rate;
-          nodes[m.id] = m.nodes;
-          interior[m.id] = m.interior;
-        });
-  }
+        surfaces_bytes);
+  };
+  pipeline::detail::ordered_stream<RateMsg>(
+      0, np, in_flight,
+      [&](uint32_t id) {
+        auto m = std::make_shared<RateMsg>();
+        m->id = id;
+        layout::PatchRecord r;
+        records.read(id, r);
+        // The home's own entry is made here (its profile comes with it).
+        auto home = job.make(r, nullptr, &m->profile);
+        geometry->get(id, [&] { return home; }, surfaces_bytes);
+        std::vector<std::shared_ptr<const Surfaces>> nbs;
+        nbs.reserve(r.neighbours.size());
+        for (uint32_t nb : r.neighbours) nbs.push_back(geometry_of(nb));
+        Scratch& s = scratch.local();
+        job.load_seen(r, s);
+        const std::vector<double> unit(nbs.size(), 1.0);
+        const PatchSampling ctx = job.sampling(r, *home, nbs, unit, 1.0, 1.0, false, s);
+        const blend::PatchSurface& g = home->geometry;
+        const uint64_t n = r.interior_count();
+        const double h = std::max(g.spacing, 1e-300);
+        const int nu = std::clamp(static_cast<int>(std::ceil(g.extended.width() / h)), 1, 8192);
+        const int nv = std::clamp(static_cast<int>(std::ceil(g.extended.height() / h)), 1, 8192);
+        const double hu = g.extended.width() / nu, hv = g.extended.height() / nv;
+        double area = 0;
+        for (int j = 0; j < nv; ++j)
+          for (int i = 0; i < nu; ++i) {
+            const double u = g.extended.u0 + (i + 0.5) * hu;
+            const double v = g.extended.v0 + (j + 0.5) * hv;
+            const SiteCover c = evaluate_cover(ctx, u, v, {});
+            if (c.claimed && site_supported(ctx, c)) area += c.area_factor;
+          }
+        area *= hu * hv;
+        // A patch that owns (almost) nothing keeps its own spacing, so neighbours blending its
+        // rate see a sane number.
+        const double fallback = g.spacing * g.spacing * double(n);
+        if (!(area > 0.05 * fallback)) area = fallback;
+        m->area = area;
+        m->spacing = std::sqrt(area / double(std::max<uint64_t>(1, n)));
+        m->sda_rms = r.sda_rms;
+        if (!search) m->rate = choose_rate(m->profile, m->spacing, rp, r.sda_rms);
+        m->nodes = m->profile.nodes;
+        m->interior = n;
+        return m;
+      },
+      [&](RateMsg& m) {
+        rates[m.id] = m.rate;
+        nodes[m.id] = m.nodes;
+        interior[m.id] = m.interior;
+        spacing[m.id] = m.spacing;
+        area_of[m.id] = m.area;
+        sda_rms[m.id] = m.sda_rms;
+        if (search) profiles[m.id] = std::move(m.profile);
+      });
   stats.seconds_rates = seconds_since(t0);
 
+  // ---- Count target: the bound search of ModelResampler::find_error_bound, with the count
+  // estimate from the patches' areas (in memory, no I/O) and each real count one streamed
+  // placement pass over the geometry surfaces.
+  if (search) {
+    t0 = Clock::now();
+    auto rates_for = [&](double e) {
+      RateParams q = rp;
+      q.max_error = e;
+      q.keep_power = 0;
+      q.factor = 0;
+      std::vector<PatchRate> out(np);
+      for (uint32_t id = 0; id < np; ++id)
+        out[id] = choose_rate(profiles[id], spacing[id], q, sda_rms[id]);
+      return out;
+    };
+    auto est = [&](double e) {
+      const auto r = rates_for(e);
+      double n = 0;
+      for (uint32_t id = 0; id < np; ++id) n += area_of[id] * r[id].density();
+      return n;
+    };
+    struct CountMsg {
+      uint32_t id = 0;
+      uint64_t count = 0;
+    };
+    auto count = [&](const std::vector<PatchRate>& r) {
+      uint64_t total = 0;
+      const SamplePattern& pattern = SamplePattern::standard();
+      pipeline::detail::ordered_stream<CountMsg>(
+          0, np, in_flight,
+          [&](uint32_t id) {
+            auto m = std::make_shared<CountMsg>();
+            m->id = id;
+            layout::PatchRecord rec;
+            records.read(id, rec);
+            auto home = geometry_of(id);
+            std::vector<std::shared_ptr<const Surfaces>> nbs;
+            std::vector<double> density;
+            for (uint32_t nb : rec.neighbours) {
+              nbs.push_back(geometry_of(nb));
+              density.push_back(r[nb].density());
+            }
+            Scratch& s = scratch.local();
+            job.load_seen(rec, s);
+            m->count = count_samples(job.sampling(rec, *home, nbs, density, r[id].density(),
+                                                  r[id].interval, false, s),
+                                     pattern);
+            return m;
+          },
+          [&](CountMsg& m) { total += m.count; });
+      return total;
+    };
+    const double target = double(options.target_points);
+    const double diag = std::max(job.points().bounds().diagonal(), 1e-300);
+    auto solve = [&](double want, double lo, double hi) {
+      for (int it = 0; it < 60 && hi / lo > 1 + 1e-9; ++it) {
+        const double mid = std::sqrt(lo * hi);
+        (est(mid) > want ? lo : hi) = mid;
+      }
+      return std::sqrt(lo * hi);
+    };
+    const double e_min = diag * 1e-10, e_max = diag;
+    double e = solve(target, e_min, e_max);
+    double lo = e_min, hi = e_max, best_e = e, best_gap = 1e300;
+    for (int pass = 0; pass < options.max_count_passes; ++pass) {
+      const uint64_t c = count(rates_for(e));
+      ++stats.count_passes;
+      const double gap = std::abs(double(c) - target) / target;
+      if (gap < best_gap) best_gap = gap, best_e = e;
+      if (gap <= options.target_tolerance) break;
+      (double(c) > target ? lo : hi) = e;
+      const double k = c > 0 ? double(c) / std::max(1.0, est(e)) : 0.5;
+      double next = solve(target / std::max(k, 1e-6), e_min, e_max);
+      if (!(next > lo && next < hi) || next == e) next = std::sqrt(lo * hi);
+      if (hi / lo < 1 + 1e-12) break;
+      e = next;
+    }
+    rates = rates_for(best_e);
+    stats.max_error = best_e;
+    stats.keep_power = 0;
+    stats.factor = 0;
+    stats.times.search = seconds_since(t0);
+    std::vector<SpectrumProfile>().swap(profiles);
+  }
+
+
   // ---- Pass 2: band limiting, placement, evaluation, measurement, in patch order.
+  geometry.reset();  // its budget goes to the surfaces of pass 2
   t0 = Clock::now();
   io::WriteOptions wo;
   wo.ascii = options.ascii;

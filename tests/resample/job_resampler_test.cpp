@@ -162,6 +162,28 @@ TEST_F(JobResampler, MaxErrorBoundsTheEstimate) {
   EXPECT_GT(e2e::read_all(path("me2.ply")).size(), pts.size());
 }
 
+TEST_F(JobResampler, TargetPointsSearchesTheBoundByStreamedCounts) {
+  const auto r = e2e::run("-q --threads 2 subsample " + path("in.job") + " " + path("tp.ply") +
+                          " --target-points 10% --no-measure --memory 32MiB --report " +
+                          path("tp.json"));
+  ASSERT_EQ(r.exit_code, 0) << r.output;
+  const auto j = read_json(path("tp.json"));
+  const auto pts = e2e::read_all(path("tp.ply"));
+  EXPECT_EQ(size_t(j["points_out"]), pts.size());
+  EXPECT_NEAR(double(pts.size()), 20000.0, 200.0);  // the in-memory tolerance, 1%
+  EXPECT_GE(int(j["count_passes"]), 1);
+  EXPECT_LE(int(j["count_passes"]), 6);
+  EXPECT_LE(double(j["estimated_error"]["max"]), double(j["max_error"]) * (1 + 1e-9));
+  std::printf("target 20000: %zu points, bound %.4g, %d placement passes, search %.2f s\n",
+              pts.size(), double(j["max_error"]), int(j["count_passes"]),
+              double(j["seconds"]["search"]));
+  // The search is as deterministic as the rest.
+  const auto o = e2e::run("-q --threads 1 subsample " + path("in.job") + " " + path("tp1.ply") +
+                          " --target-points 10% --no-measure");
+  ASSERT_EQ(o.exit_code, 0) << o.output;
+  EXPECT_EQ(e2e::slurp(path("tp.ply")), e2e::slurp(path("tp1.ply")));
+}
+
 TEST_F(JobResampler, FactorResamplesUniformly) {
   const auto r = e2e::run("-q subsample " + path("in.job") + " " + path("f.ply") +
                           " --factor 0.1 --no-measure");
@@ -179,12 +201,11 @@ TEST_F(JobResampler, ClearErrors) {
   EXPECT_EQ(r.exit_code, 1) << r.output;
   EXPECT_NE(r.output.find("no patch records"), std::string::npos) << r.output;
   EXPECT_FALSE(fs::exists(path("x.ply")));
-  // Not offered out of core, with the reason.
+  // The baselines are in-memory only.
   const auto t = e2e::run("subsample " + path("in.job") + " " + path("x.ply") +
-                          " --target-points 10%");
+                          " --method voxel --target-points 10%");
   EXPECT_EQ(t.exit_code, 2) << t.output;
-  EXPECT_NE(t.output.find("--target-points needs the whole model in memory"), std::string::npos)
-      << t.output;
+  EXPECT_NE(t.output.find("not on a job directory"), std::string::npos) << t.output;
   EXPECT_FALSE(fs::exists(path("x.ply")));
 }
 

@@ -99,9 +99,6 @@ void run_job_subsample(const SubsampleOptions& o) {
   if (o.method != "spectral")
     throw UsageError("--method " + o.method + " works on a point file or store, not on a job "
                      "directory");
-  if (!o.target_points.empty())
-    throw UsageError("--target-points needs the whole model in memory; give --max-error or "
-                     "--keep-power with a job directory");
   resample::JobResampleOptions jo;
   pipeline::EngineParams engine;
   apply_memory_option(o.memory, engine);
@@ -109,12 +106,14 @@ void run_job_subsample(const SubsampleOptions& o) {
   jo.ascii = o.ascii;
   jo.measure = !o.no_measure;
   const double diag = resample::job_diagonal(o.input);
+  jo.target_points = parse_target(o.target_points, resample::job_point_count(o.input));
   jo.rate.max_error = parse_error_bound(o.max_error, diag);
   jo.rate.keep_power = parse_fraction(o.keep_power, "--keep-power");
   jo.rate.factor = o.factor;
   jo.rate.max_interval = o.max_interval;
   jo.rate.min_interval = o.min_interval;
-  if (jo.rate.max_error <= 0 && jo.rate.keep_power <= 0 && jo.rate.factor <= 0)
+  if (jo.rate.max_error <= 0 && jo.rate.keep_power <= 0 && jo.rate.factor <= 0 &&
+      jo.target_points == 0)
     jo.rate.keep_power = 0.98;
   const resample::JobResampleStats st = resample::resample_job(o.input, o.output, jo);
   const double n_in = double(std::max<uint64_t>(1, st.points_in));
@@ -128,12 +127,14 @@ void run_job_subsample(const SubsampleOptions& o) {
       line, sizeof line,
       "subsample (job, out of core): %llu -> %llu points (%.2f%%), %u patches (%u band-limited)\n"
       "  signal power kept %.2f%%; Parseval estimate: max %.4g, RMS %.4g; %s\n"
-      "  interval %.4g .. %.4g (mean %.4g); rates %.2fs, output %.2fs; peak private memory %s "
+      "  bound %.4g (%.4f%% of the diagonal); interval %.4g .. %.4g (mean %.4g)\n"
+      "  rates %.2fs, search %.2fs (%u placements), output %.2fs; peak private memory %s "
       "(budget %s)",
       (unsigned long long)st.points_in, (unsigned long long)st.points_out,
       100.0 * st.points_out / n_in, st.patches, st.filtered_patches, 100 * st.signal_power_kept,
-      st.estimated_error_max, st.estimated_error_rms, mline, st.interval_min, st.interval_max,
-      st.interval_mean, st.seconds_rates, st.seconds_output, format_bytes(st.peak_private).c_str(),
+      st.estimated_error_max, st.estimated_error_rms, mline, st.max_error,
+      diag > 0 ? 100 * st.max_error / diag : 0.0, st.interval_min, st.interval_max,
+      st.interval_mean, st.seconds_rates, st.times.search, st.count_passes, st.seconds_output, format_bytes(st.peak_private).c_str(),
       format_bytes(jo.memory).c_str());
   note(line);
   if (o.report.empty()) return;
@@ -155,6 +156,8 @@ void run_job_subsample(const SubsampleOptions& o) {
   r["max_error_relative_to_diagonal"] = diag > 0 ? st.max_error / diag : 0;
   r["keep_power"] = st.keep_power;
   r["factor"] = st.factor;
+  r["target_points"] = jo.target_points;
+  r["count_passes"] = st.count_passes;
   r["signal_power_kept"] = st.signal_power_kept;
   r["estimated_error"] = {{"what", "Parseval RMS of the band limiting over each patch grid"},
                           {"max", st.estimated_error_max},
@@ -171,6 +174,7 @@ void run_job_subsample(const SubsampleOptions& o) {
   r["refitted_normals"] = st.refitted_normals;
   r["surfaces_computed"] = st.surfaces_computed;
   r["seconds"] = {{"rates", st.seconds_rates},
+                  {"search", st.times.search},
                   {"output", st.seconds_output},
                   {"placement", st.times.placement},
                   {"evaluation", st.times.evaluation},
