@@ -13,7 +13,9 @@
 # SPECSTREAM (binary; default: built by scripts/setup.sh), BENCH_DIR (default
 # /work/bench-engine), MEMORY (default 1GiB), SEED (default 1; the kill schedule's seed, the
 # input's is always 1), KEEP_INPUTS=1 keeps the generated input, DOC (default
-# docs/benchmarks/crash-soak.md). About 200 bytes per point of free disk; the reference job
+# docs/benchmarks/crash-soak.md), SIGNAL=INT or TERM (default KILL) sends that signal instead
+# and reports the exit codes and how long each run took to stop (R13). About 200 bytes per
+# point of free disk; the reference job
 # is deleted before the soaked one starts.
 #
 # Kill schedule. The uninterrupted run's report gives each phase's seconds; laid end to end they
@@ -83,6 +85,9 @@ echo "== soak: $kills kills, seed $seed ($(cat "$tag.load-soak.txt"))"
 soak_rc=0
 python3 - "$ss" "$in" "$out" "$job" "$memory" "$tag" "$kills" "$seed" <<'PY' || soak_rc=$?
 import json, os, random, signal, statistics, subprocess, sys, time
+# SIGNAL=INT or TERM soaks the graceful stop instead (reliability plan R13): the run must
+# journal its unit in flight and exit 130 / 143 within 2 s; the resume is checked the same way.
+SIG = getattr(signal, 'SIG' + os.environ.get('SIGNAL', 'KILL'))
 ss, inp, out, job, memory, tag, kills, seed = sys.argv[1:9]
 kills, seed = int(kills), int(seed)
 rng = random.Random(seed)
@@ -190,9 +195,15 @@ try:
             if kill_at is not None and tnow >= kill_at: break
             time.sleep(0.01)
         if proc.poll() is None:
-            proc.send_signal(signal.SIGKILL)
+            proc.send_signal(SIG)
             tk = time.monotonic()
-            proc.wait()
+            try:
+                proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:  # never stopped: counted, then killed
+                proc.send_signal(signal.SIGKILL)
+                proc.wait()
+                rec['hung'] = True
+            rec['exit_s'] = time.monotonic() - tk
             rec['killed'] = True
             # Work in flight: the time since the newest finished item (since the start if none).
             rec['since_step_s'] = tk - last_change
@@ -255,7 +266,7 @@ rm -rf "$job" "$out" "$out.partial" "$tag.ref.job" "$tag.ref.ply"
 [ "${KEEP_INPUTS:-0}" = 1 ] || rm -f "$in"
 
 python3 - "$tag" "$memory" "$size" "$doc" "$sha_ok" "$verify_ok" "$count_ok" <<'PY'
-import datetime, json, os, statistics, sys
+import collections, datetime, json, os, statistics, sys
 tag, memory, size, doc_path = sys.argv[1:5]
 sha_ok, verify_ok, count_ok = (a == '1' for a in sys.argv[5:8])
 rd = lambda p: open(p).read().strip()
@@ -336,6 +347,11 @@ summary = "\n".join([
     f"{int(rd(tag + '.ref.count')):,}: {'equal' if count_ok else '**DIFFERENT**'}) |",
     f"| kills delivered | {len(kills)} of {soak['kills_asked']} asked |",
     f"| compound kills | {sum(1 for k in kills if k['kind'] == 'compound')} |",
+    *([] if os.environ.get('SIGNAL', 'KILL') == 'KILL' else [
+        f"| signal | SIG{os.environ['SIGNAL']} |",
+        f"| exit after the signal | max {max((r.get('exit_s', 0) for r in soak['runs'] if r.get('killed')), default=0):.2f} s; "
+        f"exit codes {dict(sorted(collections.Counter(str(r.get('rc')) for r in soak['runs'] if r.get('killed')).items()))}; "
+        f"hung {sum(1 for r in soak['runs'] if r.get('hung'))} |"]),
     f"| runs | {len(runs)} (soak status: {soak['status']}) |",
     f"| soak wall time | {soak['soak_seconds']:.1f} s ({run_s:.1f} s in the runs) against "
     f"{ref_s:.1f} s uninterrupted ({soak['soak_seconds'] / ref_s:.2f}x) |",
@@ -362,7 +378,8 @@ load = lambda f: rd(f).split('load average:')[1].strip()
 ref_phases = ", ".join(f"{p['phase']} {p['seconds']:.1f} s ({p['items']:,} {unit[p['phase']]})"
                        for p in ref['phases'] if not p['skipped'])
 alloc = ", ".join(f"{n} {c}" for n, c in soak['alloc'].items())
-doc = ["# Crash soak (issue 6, reliability plan R1)", "",
+doc = ["# Crash soak (issue 6, reliability plan R1)" if os.environ.get('SIGNAL', 'KILL') == 'KILL'
+       else f"# Signal soak (issue 6, reliability plan R13): SIG{os.environ['SIGNAL']} at random moments", "",
        f"Measured {datetime.date.today()}, {os.cpu_count()} cores (`nproc`), load average "
        f"{load(tag + '.load-ref.txt')} before the uninterrupted run and "
        f"{load(tag + '.load-soak.txt')} before the soak. {points:,} generated points "
@@ -371,7 +388,9 @@ doc = ["# Crash soak (issue 6, reliability plan R1)", "",
        f"{memory}`: once uninterrupted ({ref_s:.1f} s: {ref_phases}), then SIGKILLed "
        f"{soak['kills_asked']} times with the same command run again after every kill until "
        "the job completed.", "",
-       f"Reproduce: `SEED={soak['seed']} MEMORY={memory} scripts/crash-soak.sh {size} "
+       f"Reproduce: `SEED={soak['seed']} MEMORY={memory} "
+       f"{'' if os.environ.get('SIGNAL', 'KILL') == 'KILL' else 'SIGNAL=' + os.environ['SIGNAL'] + ' '}"
+       f"scripts/crash-soak.sh {size} "
        f"{soak['kills_asked']}`.", "",
        "Kill schedule: the phases' seconds in the uninterrupted run's report, laid end to "
        "end, make a reference timeline. The plain kills (all but a quarter) get target "
