@@ -89,7 +89,7 @@ rd = lambda p: open(p).read().strip()
 ref = json.load(open(tag + '.ref.json'))
 ref_s = float(rd(tag + '.ref.seconds'))
 per_item = {p['phase']: p['seconds'] / max(1, p['items']) for p in ref['phases']}
-unit = {'import': 'points', 'bsp': 'build', 'layout': 'blocks', 'records': 'patches',
+unit = {'import': 'points', 'bsp': 'items handled', 'layout': 'blocks', 'records': 'patches',
         'filter': 'patches'}
 runs = []
 k = 1
@@ -116,9 +116,9 @@ for i, k in enumerate(runs):
         if len(w) == 2 and w[0] == phase:
             frm = int(w[1]); break
     if phase == 'bsp':
-        # One unit: the whole build is redone; the trace says only that it had started.
-        redo_items = 'the build so far'
-        bsp_start = 0.0
+        # The BSP journals its own units (streamed split groups, distribution, blocks); its
+        # trace moves at those, so the difference is the work the kill lost, in items handled.
+        redo_items = f"{max(0, items - frm):,} items handled"
         redo_s = None
     else:
         redo = max(0, items - frm)
@@ -147,8 +147,9 @@ doc = ["# Resume benchmark (issue 6)", "",
        "had finished (SPECSTREAM_TRACE); 'continued from' is the item the next run's "
        "engine continued that phase from (SPECSTREAM_RESUME_LOG, the same as a run report's "
        "`resumed_from`); their difference is the work the kill cost (finished but not yet "
-       "journaled: at most one unit, --unit-points 262,144 points, or one layout unit of blocks, "
-       "plus the units in flight). The BSP build is one unit, so a kill inside it redoes it.", "",
+       "journaled: at most one unit, --unit-points (default 1,048,576) points, or one layout "
+       "unit of blocks, plus the units in flight). The BSP journals its own units (a group of "
+       "streamed splits, distributed points, emitted blocks; docs/resume.md).", "",
        table, "", summary, ""]
 open("docs/benchmarks/resume.md", "w").write("\n".join(doc))
 PY
