@@ -8,7 +8,9 @@
 #include <sys/wait.h>
 #include <unistd.h>
 
+#include <algorithm>
 #include <chrono>
+#include <cstdlib>
 #include <cstdio>
 #include <filesystem>
 #include <fstream>
@@ -604,12 +606,22 @@ TEST(Resume, KilledAtTheFirstMiddleAndLastItemOfEveryPhase) {
   ASSERT_EQ(run_to_end(f, ref, f.dir / "ref.job", {}, {"--report", (f.dir / "ref.json").string()}),
             0);
   const auto report = nlohmann::json::parse(slurp(f.dir / "ref.json"));
+  // SPECSTREAM_WHITEBOX_RANDOM=K adds K seeded random items per phase (the plan's long size,
+  // R2: every point x 10 random n); the points of a phase are hit in ascending order, one job
+  // all along.
+  const char* extra = std::getenv("SPECSTREAM_WHITEBOX_RANDOM");
+  const int random_per_phase = extra ? std::atoi(extra) : 0;
+  std::mt19937_64 rng(11);
   std::vector<std::string> kill_points;
   for (const auto& p : report["phases"]) {
     const std::string name = p["phase"];
     const uint64_t n = name == "import" ? points : p["items"].get<uint64_t>();
-    for (uint64_t at : {uint64_t(1), std::max<uint64_t>(1, n / 2), std::max<uint64_t>(1, n - 1)})
-      kill_points.push_back(name + ":" + std::to_string(at));
+    std::vector<uint64_t> at = {uint64_t(1), std::max<uint64_t>(1, n / 2),
+                                std::max<uint64_t>(1, n - 1)};
+    for (int k = 0; k < random_per_phase; ++k) at.push_back(1 + rng() % std::max<uint64_t>(1, n - 1));
+    std::sort(at.begin(), at.end());
+    at.erase(std::unique(at.begin(), at.end()), at.end());
+    for (uint64_t a : at) kill_points.push_back(name + ":" + std::to_string(a));
   }
   const fs::path out = f.dir / "out.ply", job = f.dir / "out.job";
   int survived = 0;
@@ -620,9 +632,9 @@ TEST(Resume, KilledAtTheFirstMiddleAndLastItemOfEveryPhase) {
   }
   ASSERT_EQ(run_to_end(f, out, job), 0) << slurp(f.dir / "log.txt");
   EXPECT_EQ(slurp(out), slurp(ref));
-  std::printf("%zu kill points (first, middle, last item of each phase): %d reached and "
-              "survived\n",
-              kill_points.size(), survived);
+  std::printf("%zu kill points (first, middle, last item of each phase, %d random more each): "
+              "%d reached and survived\n",
+              kill_points.size(), random_per_phase, survived);
 }
 
 // The BSP build out of core (--memory 16MiB on 400,000 points: streamed splits, partition
