@@ -543,57 +543,85 @@ TEST(Resume, SigintStopsCleanlyAndASecondProcessIsRefused) {
 // skipped otherwise). (1) Too little space up front: refused before any work, saying how much
 // is needed. (2) The disk fills while the job runs: one clear "No space left on device" error
 // naming a file, exit 1 (never a SIGBUS), no partial output under its final name; after space
-// is freed the resume completes byte-identically.
+// is freed the resume completes byte-identically. In the suite the disk fills once the BSP
+// starts; SPECSTREAM_DISKFULL_LONG=1 runs the plan's long size, 3 sizes x 3 phases (import,
+// bsp, filter).
 TEST(Resume, RealDiskFullIsAClearErrorAndTheResumeCompletesAfterSpaceIsFreed) {
   if (geteuid() != 0) GTEST_SKIP() << "needs root to mount a tmpfs";
-  Fixture f = make_fixture("diskfull", 300000);
-  const fs::path ref = f.dir / "ref.ply";
-  ASSERT_EQ(run_to_end(f, ref, f.dir / "ref.job"), 0) << slurp(f.dir / "log.txt");
-  const fs::path mnt = f.dir / "small";
-  fs::create_directories(mnt);
-  const std::string mount_cmd = "mount -t tmpfs -o size=4M tmpfs '" + mnt.string() + "' 2>&1";
-  if (std::system(mount_cmd.c_str()) != 0) GTEST_SKIP() << "cannot mount a tmpfs here";
-  struct Unmount {
-    fs::path m;
-    ~Unmount() { [[maybe_unused]] int r = std::system(("umount '" + m.string() + "'").c_str()); }
-  } unmount{mnt};
-  const fs::path out = mnt / "out.ply", job = mnt / "out.job";
-  // (1) refused up front
-  Child small(f.args(out, job), {}, f.dir / "log.txt");
-  EXPECT_EQ(small.wait(), 1);
-  const std::string log1 = slurp(f.dir / "log.txt");
-  EXPECT_NE(log1.find("not enough disk space in " + job.string() + ": the job needs about "),
-            std::string::npos)
-      << log1;
-  // (2) enough space to start; then the disk is filled once the BSP build starts
-  ASSERT_EQ(std::system(("mount -o remount,size=256M '" + mnt.string() + "'").c_str()), 0);
-  const fs::path trace = f.dir / "trace", filler = mnt / "filler";
-  Child c(f.args(out, job), {{"SPECSTREAM_TRACE", trace.string()}}, f.dir / "log.txt");
-  while (c.running() && read_trace(trace).phase != "bsp")
-    std::this_thread::sleep_for(std::chrono::microseconds(200));
-  ASSERT_TRUE(c.running());
-  {
-    // Take every free byte but a little.
-    std::ofstream fill(filler, std::ios::binary);
-    std::string mib(1 << 20, 'z');
-    for (int i = 0; i < 512 && fill.write(mib.data(), mib.size()); ++i) {
-    }
+  const bool long_size = std::getenv("SPECSTREAM_DISKFULL_LONG") != nullptr;
+  struct Case {
+    uint64_t points;
+    const char* phase;
+  };
+  std::vector<Case> cases = {{300000, "bsp"}};
+  if (long_size) {
+    cases.clear();
+    for (uint64_t n : {300000ull, 1000000ull, 2000000ull})
+      for (const char* ph : {"import", "bsp", "filter"}) cases.push_back({n, ph});
   }
-  const auto t_full = Clock::now();
-  const int code = c.wait();
-  const double seconds = std::chrono::duration<double>(Clock::now() - t_full).count();
-  const std::string log2 = slurp(f.dir / "log.txt");
-  ASSERT_NE(code, 0) << "the run did not notice the full disk";
-  EXPECT_EQ(code, 1) << log2;
-  EXPECT_NE(log2.find("No space left on device"), std::string::npos) << log2;
-  EXPECT_NE(log2.find(mnt.string()), std::string::npos) << log2;
-  EXPECT_LT(seconds, 5.0);
-  EXPECT_FALSE(fs::exists(out));
-  std::printf("disk full: exit %d after %.2f s: %s", code, seconds,
-              log2.substr(log2.find("specstream: error")).c_str());
-  fs::remove(filler);
-  ASSERT_EQ(run_to_end(f, out, job), 0) << slurp(f.dir / "log.txt");
-  EXPECT_EQ(slurp(out), slurp(ref));
+  uint64_t fixture_points = 0;
+  Fixture f;
+  fs::path ref;
+  for (const Case& cs : cases) {
+    if (cs.points != fixture_points) {
+      f = make_fixture("diskfull", cs.points);
+      fixture_points = cs.points;
+      ref = f.dir / "ref.ply";
+      ASSERT_EQ(run_to_end(f, ref, f.dir / "ref.job"), 0) << slurp(f.dir / "log.txt");
+    }
+    const fs::path mnt = f.dir / "small";
+    fs::create_directories(mnt);
+    const std::string mount_cmd = "mount -t tmpfs -o size=4M tmpfs '" + mnt.string() + "' 2>&1";
+    if (std::system(mount_cmd.c_str()) != 0) GTEST_SKIP() << "cannot mount a tmpfs here";
+    struct Unmount {
+      fs::path m;
+      ~Unmount() { [[maybe_unused]] int r = std::system(("umount '" + m.string() + "'").c_str()); }
+    } unmount{mnt};
+    const fs::path out = mnt / "out.ply", job = mnt / "out.job";
+    // (1) refused up front
+    Child small(f.args(out, job), {}, f.dir / "log.txt");
+    EXPECT_EQ(small.wait(), 1);
+    const std::string log1 = slurp(f.dir / "log.txt");
+    EXPECT_NE(log1.find("not enough disk space in " + job.string() + ": the job needs about "),
+              std::string::npos)
+        << log1;
+    // (2) enough space to start (the job's estimate is ~190 bytes a point); then the disk is
+    // filled once the phase starts
+    const uint64_t mib = std::max<uint64_t>(256, cs.points * 400 / (1 << 20));
+    ASSERT_EQ(std::system(("mount -o remount,size=" + std::to_string(mib) + "M '" +
+                           mnt.string() + "'").c_str()),
+              0);
+    const fs::path trace = f.dir / "trace", filler = mnt / "filler";
+    fs::remove(trace);
+    Child c(f.args(out, job), {{"SPECSTREAM_TRACE", trace.string()}}, f.dir / "log.txt");
+    while (c.running() && read_trace(trace).phase != cs.phase)
+      std::this_thread::sleep_for(std::chrono::microseconds(200));
+    ASSERT_TRUE(c.running()) << "the run ended before its " << cs.phase << " phase was seen";
+    {
+      // Take every free byte but a little.
+      std::ofstream fill(filler, std::ios::binary);
+      std::string block(1 << 20, 'z');
+      for (uint64_t i = 0; i < 2 * mib && fill.write(block.data(), block.size()); ++i) {
+      }
+    }
+    const auto t_full = Clock::now();
+    const int code = c.wait();
+    const double seconds = std::chrono::duration<double>(Clock::now() - t_full).count();
+    const std::string log2 = slurp(f.dir / "log.txt");
+    ASSERT_NE(code, 0) << "the run did not notice the full disk";
+    EXPECT_EQ(code, 1) << log2;
+    EXPECT_NE(log2.find("No space left on device"), std::string::npos) << log2;
+    EXPECT_NE(log2.find(mnt.string()), std::string::npos) << log2;
+    EXPECT_LT(seconds, 5.0);
+    EXPECT_FALSE(fs::exists(out));
+    const size_t at = log2.find("specstream: error");
+    std::printf("disk full (%llu points, in %s): exit %d after %.2f s: %s",
+                static_cast<unsigned long long>(cs.points), cs.phase, code, seconds,
+                at == std::string::npos ? log2.c_str() : log2.substr(at).c_str());
+    fs::remove(filler);
+    ASSERT_EQ(run_to_end(f, out, job), 0) << slurp(f.dir / "log.txt");
+    EXPECT_EQ(slurp(out), slurp(ref));
+  }
 }
 
 // R2: whitebox kill points: every phase killed at its first, middle and last item, one job
