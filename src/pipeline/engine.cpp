@@ -1044,19 +1044,13 @@ FilterReport phase_filter(Ctx& c, const std::string& output, const spectral::Fil
         ns_read += ns_since(t0);
         t0 = Clock::now();
         out->end = r.interior_ranges.back().begin + r.interior_ranges.back().count;
-        // Walk each neighbour's (ascending) overlap ids alongside the (ascending) interior ids.
-        std::vector<size_t> cursor(nbs.size(), 0);
+        detail::CoveringWalk covering(nbs);
         std::vector<const blend::PatchSurface*> others;
         size_t k = 0;
         for (const auto& range : r.interior_ranges)
           for (uint64_t g = range.begin; g < range.begin + range.count; ++g, ++k) {
             others.clear();
-            for (size_t q = 0; q < nbs.size(); ++q) {
-              const auto& ids = nbs[q]->overlap_ids;
-              size_t& cur = cursor[q];
-              while (cur < ids.size() && ids[cur] < g) ++cur;
-              if (cur < ids.size() && ids[cur] == g) others.push_back(&nbs[q]->surface);
-            }
+            covering.at(g, nbs, [&](size_t q) { others.push_back(&nbs[q]->surface); });
             Point& p = out->points[k];
             const Eigen::Vector3d x(p.p[0], p.p[1], p.p[2]);
             const Eigen::Vector3d n0(p.n[0], p.n[1], p.n[2]);

@@ -102,6 +102,29 @@ inline void range_spans(const store::StoreReader& s, uint64_t begin, uint64_t co
   }
 }
 
+// The neighbours whose overlap holds each interior point of a patch. The interior ids come in
+// ascending store order and every neighbour's overlap ids are ascending, so one cursor per
+// neighbour walks them alongside: at(g) (g ascending over calls) gives the indices q of the
+// neighbours holding point g.
+class CoveringWalk {
+ public:
+  template <class Neighbours>
+  explicit CoveringWalk(const Neighbours& nbs) : cursor_(nbs.size(), 0) {}
+  // `nbs[q]->overlap_ids` ascending; calls take(q) for every neighbour that holds g.
+  template <class Neighbours, class Take>
+  void at(uint64_t g, const Neighbours& nbs, Take&& take) {
+    for (size_t q = 0; q < cursor_.size(); ++q) {
+      const auto& ids = nbs[q]->overlap_ids;
+      size_t& cur = cursor_[q];
+      while (cur < ids.size() && ids[cur] < g) ++cur;
+      if (cur < ids.size() && ids[cur] == g) take(q);
+    }
+  }
+
+ private:
+  std::vector<size_t> cursor_;
+};
+
 // A bounded LRU cache of shared values keyed by patch id; values are made outside the lock
 // (two threads may make the same one: the results are identical, one is kept).
 template <class Value>

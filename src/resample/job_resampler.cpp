@@ -314,25 +314,8 @@ JobResampleStats resample_job(const std::string& job_dir, const std::string& out
         job.load_seen(r, s);
         const std::vector<double> unit(nbs.size(), 1.0);
         const PatchSampling ctx = job.sampling(r, *home, nbs, unit, 1.0, 1.0, false, s);
-        const blend::PatchSurface& g = home->geometry;
         const uint64_t n = r.interior_count();
-        const double h = std::max(g.spacing, 1e-300);
-        const int nu = std::clamp(static_cast<int>(std::ceil(g.extended.width() / h)), 1, 8192);
-        const int nv = std::clamp(static_cast<int>(std::ceil(g.extended.height() / h)), 1, 8192);
-        const double hu = g.extended.width() / nu, hv = g.extended.height() / nv;
-        double area = 0;
-        for (int j = 0; j < nv; ++j)
-          for (int i = 0; i < nu; ++i) {
-            const double u = g.extended.u0 + (i + 0.5) * hu;
-            const double v = g.extended.v0 + (j + 0.5) * hv;
-            const SiteCover c = evaluate_cover(ctx, u, v, {});
-            if (c.claimed && site_supported(ctx, c)) area += c.area_factor;
-          }
-        area *= hu * hv;
-        // A patch that owns (almost) nothing keeps its own spacing, so neighbours blending its
-        // rate see a sane number.
-        const double fallback = g.spacing * g.spacing * double(n);
-        if (!(area > 0.05 * fallback)) area = fallback;
+        const double area = claimed_area(ctx, n);
         m->area = area;
         m->spacing = std::sqrt(area / double(std::max<uint64_t>(1, n)));
         m->sda_rms = r.sda_rms;
@@ -404,31 +387,10 @@ JobResampleStats resample_job(const std::string& job_dir, const std::string& out
           [&](CountMsg& m) { total += m.count; });
       return total;
     };
-    const double target = double(options.target_points);
-    const double diag = std::max(job.points().bounds().diagonal(), 1e-300);
-    auto solve = [&](double want, double lo, double hi) {
-      for (int it = 0; it < 60 && hi / lo > 1 + 1e-9; ++it) {
-        const double mid = std::sqrt(lo * hi);
-        (est(mid) > want ? lo : hi) = mid;
-      }
-      return std::sqrt(lo * hi);
-    };
-    const double e_min = diag * 1e-10, e_max = diag;
-    double e = solve(target, e_min, e_max);
-    double lo = e_min, hi = e_max, best_e = e, best_gap = 1e300;
-    for (int pass = 0; pass < options.max_count_passes; ++pass) {
-      const uint64_t c = count(rates_for(e));
-      ++stats.count_passes;
-      const double gap = std::abs(double(c) - target) / target;
-      if (gap < best_gap) best_gap = gap, best_e = e;
-      if (gap <= options.target_tolerance) break;
-      (double(c) > target ? lo : hi) = e;
-      const double k = c > 0 ? double(c) / std::max(1.0, est(e)) : 0.5;
-      double next = solve(target / std::max(k, 1e-6), e_min, e_max);
-      if (!(next > lo && next < hi) || next == e) next = std::sqrt(lo * hi);
-      if (hi / lo < 1 + 1e-12) break;
-      e = next;
-    }
+    const double best_e = search_error_bound(
+        est, [&](double e) { return count(rates_for(e)); }, double(options.target_points),
+        job.points().bounds().diagonal(), options.target_tolerance, options.max_count_passes,
+        &stats.count_passes);
     rates = rates_for(best_e);
     stats.max_error = best_e;
     stats.keep_power = 0;
@@ -491,18 +453,13 @@ JobResampleStats resample_job(const std::string& job_dir, const std::string& out
         if (!options.measure) return m;
         // Every interior point against the blended band-limited surface: the covering patches
         // are the neighbours whose (ascending) overlap ids hold the point.
-        std::vector<size_t> cursor(nbs.size(), 0);
+        pipeline::detail::CoveringWalk covering(nbs);
         std::vector<const blend::PatchSurface*> others;
         size_t k = 0;
         for (const auto& range : r.interior_ranges)
           for (uint64_t g = range.begin; g < range.begin + range.count; ++g, ++k) {
             others.clear();
-            for (size_t q = 0; q < nbs.size(); ++q) {
-              const auto& ids = nbs[q]->overlap_ids;
-              size_t& cur = cursor[q];
-              while (cur < ids.size() && ids[cur] < g) ++cur;
-              if (cur < ids.size() && ids[cur] == g) others.push_back(&nbs[q]->filtered);
-            }
+            covering.at(g, nbs, [&](size_t q) { others.push_back(&nbs[q]->filtered); });
             const Eigen::Vector3d x = pos(s.seen[k]);
             const blend::BlendedPoint b = blend::blend_point(x, home->filtered, others, blend);
             const double d = std::abs((x - b.position).dot(b.normal));

@@ -101,24 +101,8 @@ ModelResampler::ModelResampler(const pipeline::SpectralModel& model, std::span<c
   for_each_patch(np, [&](uint32_t id) {
     Scratch& s = scratch.local();
     const PatchSampling ctx = sampling(id, unit, nullptr, s);
-    const blend::PatchSurface& g = geometry_[id];
     const size_t n = layout.patches[id].points.size();
-    const double h = std::max(g.spacing, 1e-300);
-    const int nu = std::clamp(static_cast<int>(std::ceil(g.extended.width() / h)), 1, 8192);
-    const int nv = std::clamp(static_cast<int>(std::ceil(g.extended.height() / h)), 1, 8192);
-    const double hu = g.extended.width() / nu, hv = g.extended.height() / nv;
-    double area = 0;
-    for (int j = 0; j < nv; ++j)
-      for (int i = 0; i < nu; ++i) {
-        const double u = g.extended.u0 + (i + 0.5) * hu, v = g.extended.v0 + (j + 0.5) * hv;
-        const SiteCover c = evaluate_cover(ctx, u, v, {});
-        if (c.claimed && site_supported(ctx, c)) area += c.area_factor;
-      }
-    area *= hu * hv;
-    // A patch that owns (almost) nothing keeps its own spacing, so neighbours blending its
-    // rate see a sane number.
-    const double fallback = g.spacing * g.spacing * double(n);
-    if (!(area > 0.05 * fallback)) area = fallback;
+    const double area = claimed_area(ctx, n);
     surface_area_[id] = area;
     surface_spacing_[id] = std::sqrt(area / std::max<size_t>(1, n));
   });
@@ -196,46 +180,16 @@ double ModelResampler::find_error_bound(const ResampleOptions& options, uint32_t
   RateParams rp = options.rate;
   rp.keep_power = 0;
   rp.factor = 0;
-  const double diag = std::max(diagonal(), 1e-300);
   auto est = [&](double e) {
     rp.max_error = e;
     return estimate_count(rates(rp));
   };
-  // Bisection of the estimate on log(bound) for a bound whose estimate is `want`.
-  auto solve = [&](double want, double lo, double hi) {
-    for (int it = 0; it < 60 && hi / lo > 1 + 1e-9; ++it) {
-      const double mid = std::sqrt(lo * hi);
-      (est(mid) > want ? lo : hi) = mid;
-    }
-    return std::sqrt(lo * hi);
-  };
-  const double e_min = diag * 1e-10, e_max = diag;
-  double e = solve(target, e_min, e_max);
-  // Real placements from here: the count is c(e) ~ k(e) * estimate(e) with k slowly varying,
-  // so each pass re-solves the estimate for target / k, inside a bracket that every pass
-  // tightens (the count falls as the bound grows).
-  double lo = e_min, hi = e_max;  // count(lo) >= target >= count(hi), as far as measured
-  double best_e = e, best_gap = 1e300;
-  uint64_t best_count = 0;
-  uint32_t n_passes = 0;
-  for (int pass = 0; pass < options.max_count_passes; ++pass) {
+  auto real_count = [&](double e) {
     rp.max_error = e;
-    const uint64_t c = count(rates(rp));
-    ++n_passes;
-    const double gap = std::abs(double(c) - target) / target;
-    if (gap < best_gap) best_gap = gap, best_e = e, best_count = c;
-    if (gap <= options.target_tolerance) break;
-    (double(c) > target ? lo : hi) = e;
-    const double k = c > 0 ? double(c) / std::max(1.0, est(e)) : 0.5;
-    double next = solve(target / std::max(k, 1e-6), e_min, e_max);
-    // Stay strictly inside the bracket; fall back to its geometric middle.
-    if (!(next > lo && next < hi) || next == e) next = std::sqrt(lo * hi);
-    if (hi / lo < 1 + 1e-12) break;
-    e = next;
-  }
-  if (passes) *passes = n_passes;
-  if (count_out) *count_out = best_count;
-  return best_e;
+    return count(rates(rp));
+  };
+  return search_error_bound(est, real_count, target, diagonal(), options.target_tolerance,
+                            options.max_count_passes, passes, count_out);
 }
 
 std::vector<double> ModelResampler::local_intervals(const std::vector<PatchRate>& rates) const {

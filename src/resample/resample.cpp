@@ -352,6 +352,66 @@ double blended_density_at(const PatchSampling& ctx, const Eigen::Vector3d& world
   return evaluate_cover(ctx, l.x(), l.y(), {}).density;
 }
 
+double claimed_area(const PatchSampling& ctx, uint64_t points) {
+  const blend::PatchSurface& g = *ctx.geometry;
+  const double h = std::max(g.spacing, 1e-300);
+  const int nu = std::clamp(static_cast<int>(std::ceil(g.extended.width() / h)), 1, 8192);
+  const int nv = std::clamp(static_cast<int>(std::ceil(g.extended.height() / h)), 1, 8192);
+  const double hu = g.extended.width() / nu, hv = g.extended.height() / nv;
+  double area = 0;
+  for (int j = 0; j < nv; ++j)
+    for (int i = 0; i < nu; ++i) {
+      const double u = g.extended.u0 + (i + 0.5) * hu, v = g.extended.v0 + (j + 0.5) * hv;
+      const SiteCover c = evaluate_cover(ctx, u, v, {});
+      if (c.claimed && site_supported(ctx, c)) area += c.area_factor;
+    }
+  area *= hu * hv;
+  const double fallback = g.spacing * g.spacing * double(points);
+  if (!(area > 0.05 * fallback)) area = fallback;
+  return area;
+}
+
+double search_error_bound(const std::function<double(double)>& estimate,
+                          const std::function<uint64_t(double)>& count, double target,
+                          double diagonal, double tolerance, int max_passes, uint32_t* passes,
+                          uint64_t* count_out) {
+  const double diag = std::max(diagonal, 1e-300);
+  // Bisection of the estimate on log(bound) for a bound whose estimate is `want`.
+  auto solve = [&](double want, double lo, double hi) {
+    for (int it = 0; it < 60 && hi / lo > 1 + 1e-9; ++it) {
+      const double mid = std::sqrt(lo * hi);
+      (estimate(mid) > want ? lo : hi) = mid;
+    }
+    return std::sqrt(lo * hi);
+  };
+  const double e_min = diag * 1e-10, e_max = diag;
+  double e = solve(target, e_min, e_max);
+  // Real counts from here: the count is c(e) ~ k(e) * estimate(e) with k slowly varying, so
+  // each pass re-solves the estimate for target / k, inside a bracket that every pass tightens
+  // (the count falls as the bound grows).
+  double lo = e_min, hi = e_max;  // count(lo) >= target >= count(hi), as far as measured
+  double best_e = e, best_gap = 1e300;
+  uint64_t best_count = 0;
+  uint32_t n_passes = 0;
+  for (int pass = 0; pass < max_passes; ++pass) {
+    const uint64_t c = count(e);
+    ++n_passes;
+    const double gap = std::abs(double(c) - target) / target;
+    if (gap < best_gap) best_gap = gap, best_e = e, best_count = c;
+    if (gap <= tolerance) break;
+    (double(c) > target ? lo : hi) = e;
+    const double k = c > 0 ? double(c) / std::max(1.0, estimate(e)) : 0.5;
+    double next = solve(target / std::max(k, 1e-6), e_min, e_max);
+    // Stay strictly inside the bracket; fall back to its geometric middle.
+    if (!(next > lo && next < hi) || next == e) next = std::sqrt(lo * hi);
+    if (hi / lo < 1 + 1e-12) break;
+    e = next;
+  }
+  if (passes) *passes = n_passes;
+  if (count_out) *count_out = best_count;
+  return best_e;
+}
+
 bool site_supported(const PatchSampling& ctx, const SiteCover& c) {
   if (!ctx.buckets) return true;
   const Eigen::Vector3d l = ctx.geometry->frame.to_local(c.position);

@@ -21,6 +21,7 @@
 #include <Eigen/Core>
 #include <array>
 #include <cstdint>
+#include <functional>
 #include <limits>
 #include <span>
 #include <vector>
@@ -187,6 +188,24 @@ SiteCover evaluate_cover(const PatchSampling& ctx, double u, double v,
 // a steep or folded part that the height field only extrapolates over is not supported by the
 // points of another sheet at the same parameters). True without buckets.
 bool site_supported(const PatchSampling& ctx, const SiteCover& cover);
+
+// The surface area a patch owns: its claim (the test placement uses: claimed and supported by
+// data) integrated over a lattice of one point spacing of ctx.geometry, with the area factor.
+// Claims depend on the surfaces and weights only, never on the rates, so the area is measured
+// once with any rates. A patch that owns (almost) nothing (< 5 % of spacing^2 x points) keeps
+// spacing^2 x points, so neighbours blending its rate see a sane number.
+double claimed_area(const PatchSampling& ctx, uint64_t points);
+
+// The max-error bound whose output count is closest to `target`: bisection of `estimate(e)`
+// (a cheap count estimate) on log(e) in [1e-10, 1] x diagonal, then real counts `count(e)`
+// (at most max_passes), each re-solving the estimate for target / k with k = count /
+// estimate, inside a bracket every count tightens, until the count is within `tolerance`
+// (relative). Returns the best bound; *passes and *count_out (if given) the counts made and
+// the count at that bound. Both resampling drivers (in memory, out of core) use it.
+double search_error_bound(const std::function<double(double)>& estimate,
+                          const std::function<uint64_t(double)>& count, double target,
+                          double diagonal, double tolerance, int max_passes,
+                          uint32_t* passes = nullptr, uint64_t* count_out = nullptr);
 
 // Blended sampling rate at a world point whose home is ctx.id (for coverage measurements).
 double blended_density_at(const PatchSampling& ctx, const Eigen::Vector3d& world);
