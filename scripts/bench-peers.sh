@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Peer benchmark: specstream smoothing and subsampling against CGAL (jet and bilateral smoothing,
-# grid and hierarchy simplification), PCL (moving-least-squares smoothing, voxel grid) and
+# grid, hierarchy and WLOP simplification), PCL (moving-least-squares smoothing, voxel grid) and
 # Open3D (voxel and uniform down-sampling) on noisy generated scans with known truth (bumpy
 # torus, terrain, a blurred bumpy torus), measured against the true surface. Writes the tables
 # to docs/benchmarks/peers.md.
@@ -12,9 +12,11 @@
 #   PEERS_SHAPES    surfaces (default "bumpy-torus terrain bumpy-torus-blur")
 #   PEERS_SKIP      method tags not to run at sizes above 1M, e.g. "cgal-bilateral cgal-hierarchy"
 #   MLS_SWEEP       PCL MLS search radii in mean spacings, swept at sizes up to 1M (default
-#                   "2 3 4 6"); larger sizes reuse the best multiple found for that surface
+#                   "2 3 4 6 8 12 16"); larger sizes reuse the best multiple found for that surface
 #   SS_SWEEP        specstream gaussian wavelengths swept besides the default 4s, at sizes up to
-#                   1M (default "6s 8s"); larger sizes reuse the best one of that surface
+#                   1M (default "6s 8s 12s 16s 24s 32s"); larger sizes reuse the best one
+#   Both sweeps go up their list and stop at the first setting whose RMS distance to the truth
+#   is worse than the best so far (the error is unimodal in the width: less noise, more bias).
 #   PEERS_FIX_SIGNS=0    keep the signs `specstream normals --keep-orientation` gives
 #   PEERS_REPORT_ONLY=1  rewrite the tables from the results already in BENCH_DIR
 set -euo pipefail
@@ -26,8 +28,8 @@ work=${BENCH_DIR:-/tmp/specstream-peers}
 sizes=("$@"); [ ${#sizes[@]} -eq 0 ] && sizes=(1000000)
 shapes=${PEERS_SHAPES:-"bumpy-torus terrain bumpy-torus-blur"}
 skip=" ${PEERS_SKIP:-} "
-mls_sweep=${MLS_SWEEP:-"2 3 4 6"}
-ss_sweep=${SS_SWEEP:-"6s 8s"}
+mls_sweep=${MLS_SWEEP:-"2 3 4 6 8 12 16"}
+ss_sweep=${SS_SWEEP:-"6s 8s 12s 16s 24s 32s"}
 noise=0.002
 blur=0.01
 k=24
@@ -68,6 +70,8 @@ timed() {
 skipped() { [ "$1" -gt 1000000 ] && [[ "$skip" == *" $2 "* ]]; }
 rms_of() { python3 -c "import json; print(json.load(open('$1'))['truth']['distance']['rms'])"; }
 count_of() { python3 -c "import json; print(json.load(open('$1'))['points_out'])"; }
+# worse RMS BEST: true when RMS is above BEST (the sweep has passed its best width).
+worse() { python3 -c "import sys; sys.exit(0 if float('$1') > float('$2') else 1)"; }
 
 for n in "${sizes[@]}"; do
   [ -n "${PEERS_REPORT_ONLY:-}" ] && break
@@ -104,14 +108,17 @@ for n in "${sizes[@]}"; do
     # best RMS distance to the truth is the row the peers are set against.
     if [ "$n" -le 1000000 ] || [ ! -f "$work/$shape-ss-best.txt" ]; then
       $ss -q compare "$work/$p-ss-gaussian.ply" --truth "$gen" --json > "$work/$p-ss-gaussian-truth.json"
-      printf '4s\t%s\n' "$(rms_of "$work/$p-ss-gaussian-truth.json")" > "$work/$shape-ss-sweep.tsv"
+      best_rms=$(rms_of "$work/$p-ss-gaussian-truth.json")
+      printf '4s\t%s\n' "$best_rms" > "$work/$shape-ss-sweep.tsv"
       for w in $ss_sweep; do
         timed "$p-ss-gaussian-w$w" $ss -q filter "$in" "$work/$p-ss-gaussian-w$w.ply" \
           --filter "gaussian:wavelength=$w" --report "$work/$p-ss-gaussian-w$w.json"
         $ss -q compare "$work/$p-ss-gaussian-w$w.ply" --truth "$gen" --json \
           > "$work/$p-ss-gaussian-w$w-truth.json"
-        printf '%s\t%s\n' "$w" "$(rms_of "$work/$p-ss-gaussian-w$w-truth.json")" \
-          >> "$work/$shape-ss-sweep.tsv"
+        r=$(rms_of "$work/$p-ss-gaussian-w$w-truth.json")
+        printf '%s\t%s\n' "$w" "$r" >> "$work/$shape-ss-sweep.tsv"
+        if worse "$r" "$best_rms"; then break; fi
+        best_rms=$r
       done
       best=$(sort -t$'\t' -k2,2g "$work/$shape-ss-sweep.tsv" | head -1 | cut -f1)
       src=ss-gaussian; [ "$best" != 4s ] && src=ss-gaussian-w$best
@@ -145,12 +152,15 @@ for n in "${sizes[@]}"; do
       if [ "$n" -le 1000000 ] || [ ! -f "$work/$shape-mls-best.txt" ]; then
         # Radius sweep in mean spacings; the best RMS distance to the truth is the PCL row.
         : > "$work/$shape-mls-sweep.tsv"
+        best_rms=1e300
         for r in $mls_sweep; do
           timed "$p-pcl-mls-r$r" $pcl mls "$in" "$work/$p-pcl-mls-r$r.ply" --radius-spacings "$r"
           $ss -q compare "$work/$p-pcl-mls-r$r.ply" --truth "$gen" --json \
             > "$work/$p-pcl-mls-r$r-truth.json"
-          printf '%s\t%s\n' "$r" "$(python3 -c "import json; print(json.load(open('$work/$p-pcl-mls-r$r-truth.json'))['truth']['distance']['rms'])")" \
-            >> "$work/$shape-mls-sweep.tsv"
+          rr=$(rms_of "$work/$p-pcl-mls-r$r-truth.json")
+          printf '%s\t%s\n' "$r" "$rr" >> "$work/$shape-mls-sweep.tsv"
+          if worse "$rr" "$best_rms"; then break; fi
+          best_rms=$rr
         done
         best=$(sort -t$'\t' -k2,2g "$work/$shape-mls-sweep.tsv" | head -1 | cut -f1)
         for f in ply out time; do cp "$work/$p-pcl-mls-r$best.$f" "$work/$p-pcl-mls.$f"; done
@@ -168,12 +178,22 @@ for n in "${sizes[@]}"; do
         --no-measure --report "$work/$p-ss-$t.json"
       row "$shape" $t ss-$t "specstream subsample $pct%"; tags+=(ss-$t)
       count=$(count_of "$work/$p-ss-$t.json")
+      # The denoising chain a user would run: the best-width filter's output, subsampled. Its
+      # time in the tables is the filter's plus this run's (report.py adds them).
+      timed "$p-ss-f$t" $ss -q subsample "$work/$p-ss-gaussian-best.ply" "$work/$p-ss-f$t.ply" \
+        --target-points $pct% --no-measure --report "$work/$p-ss-f$t.json"
+      row "$shape" $t ss-f$t "specstream filter gaussian (best width) + subsample $pct%"
+      tags+=(ss-f$t)
       timed "$p-cgal-grid-$t" $cgal grid "$in" "$work/$p-cgal-grid-$t.ply" --target "$count"
       row "$shape" $t cgal-grid-$t "CGAL grid_simplify"; tags+=(cgal-grid-$t)
       if ! skipped "$n" cgal-hierarchy; then
         timed "$p-cgal-hierarchy-$t" $cgal hierarchy "$in" "$work/$p-cgal-hierarchy-$t.ply" \
           --target "$count"
         row "$shape" $t cgal-hierarchy-$t "CGAL hierarchy_simplify"; tags+=(cgal-hierarchy-$t)
+      fi
+      if ! skipped "$n" cgal-wlop; then
+        timed "$p-cgal-wlop-$t" $cgal wlop "$in" "$work/$p-cgal-wlop-$t.ply" --target "$count"
+        row "$shape" $t cgal-wlop-$t "CGAL wlop_simplify_and_regularize"; tags+=(cgal-wlop-$t)
       fi
       timed "$p-pcl-voxel-$t" $pcl voxel "$in" "$work/$p-pcl-voxel-$t.ply" --target "$count"
       row "$shape" $t pcl-voxel-$t "PCL VoxelGrid"; tags+=(pcl-voxel-$t)

@@ -3,7 +3,7 @@
 // PLY, printing the wall time of the algorithm alone (reading and writing excluded), so the
 // script can set it beside the specstream command on the same input.
 //   cgal_peer ALGO IN.ply OUT.ply [--k N] [--target N] [--iterations N] [--sharpness DEG]
-//   ALGO: jet_smooth | bilateral | grid | hierarchy
+//   ALGO: jet_smooth | bilateral | grid | hierarchy | wlop
 #include <CGAL/Exact_predicates_inexact_constructions_kernel.h>
 #include <CGAL/IO/read_points.h>
 #include <CGAL/IO/write_ply_points.h>
@@ -15,6 +15,7 @@
 #include <CGAL/jet_smooth_point_set.h>
 #include <CGAL/property_map.h>
 #include <CGAL/tags.h>
+#include <CGAL/wlop_simplify_and_regularize_point_set.h>
 
 #include <chrono>
 #include <cmath>
@@ -42,7 +43,7 @@ double seconds_since(Clock::time_point t0) {
 
 [[noreturn]] void usage() {
   std::fprintf(stderr,
-               "usage: cgal_peer jet_smooth|bilateral|grid|hierarchy IN.ply OUT.ply "
+               "usage: cgal_peer jet_smooth|bilateral|grid|hierarchy|wlop IN.ply OUT.ply "
                "[--k N] [--target N] [--iterations N] [--sharpness DEG] [--no-normals]\n");
   std::exit(2);
 }
@@ -148,8 +149,14 @@ int main(int argc, char** argv) {
       hi = 1000;
     }
     std::vector<PointNormal> work;
+    // Hierarchy's count falls roughly as 1 / size, so its integer size is first guessed from
+    // that (clusters end up at about 1.45x the count ratio, as measured) and then stepped
+    // proportionally inside the bracket; the search is out of the algorithm time anyway, this
+    // only keeps a probe of many seconds from being repeated ten times.
+    double guess = algo == "hierarchy" ? std::round(1.45 * double(n_in) / double(target)) : 0;
     for (probes = 0; probes < 40; ++probes) {
-      const double mid = algo == "grid" ? std::sqrt(lo * hi) : std::floor((lo + hi) / 2);
+      double mid = algo == "grid" ? std::sqrt(lo * hi) : std::floor((lo + hi) / 2);
+      if (algo == "hierarchy" && guess > lo && guess < hi) mid = guess;
       const long got = run(mid, work);
       const double err = std::abs(double(got - target)) / double(target);
       if (err < best_err) {
@@ -159,6 +166,10 @@ int main(int argc, char** argv) {
       }
       if (err <= 0.01) break;
       if (got > target) lo = mid; else hi = mid;  // larger cells / clusters -> fewer points
+      if (algo == "hierarchy") {
+        guess = std::round(mid * double(got) / double(target));
+        if (guess == mid) guess += got > target ? 1 : -1;
+      }
       if (algo == "hierarchy" && hi - lo <= 1) break;
     }
     const double t_search = seconds_since(t_search0);
@@ -167,6 +178,29 @@ int main(int argc, char** argv) {
     t_algo = seconds_since(t0);
     pts.swap(best);
     std::printf("param %.9g probes %d search_seconds %.3f\n", chosen, probes + 1, t_search);
+  } else if (algo == "wlop") {
+    if (target <= 0) usage();
+    // WLOP keeps exactly select_percentage of the input as its sample, so the target count is
+    // met without a search. Neighbour radius and iteration count stay at CGAL's defaults (8x
+    // the average 6-neighbour spacing, 35 iterations; the radius estimate is in the timed
+    // part, as a user calling with defaults pays for it). It outputs positions only.
+    const double percentage = 100.0 * double(target) / double(n_in);
+    std::vector<Point3> sample;
+    const auto t0 = Clock::now();
+    CGAL::wlop_simplify_and_regularize_point_set<Concurrency>(
+        pts, std::back_inserter(sample),
+        CGAL::parameters::point_map(PointMap()).select_percentage(percentage));
+    t_algo = seconds_since(t0);
+    std::ofstream os(out, std::ios::binary);
+    CGAL::IO::set_binary_mode(os);
+    if (!CGAL::IO::write_PLY(os, sample)) {
+      std::fprintf(stderr, "cgal_peer: cannot write %s\n", out.c_str());
+      return 1;
+    }
+    std::printf("param %.9g probes 1 search_seconds 0\n", percentage);
+    std::printf("algo %s points_in %zu points_out %zu seconds %.3f normal_seconds 0\n",
+                algo.c_str(), n_in, sample.size(), t_algo);
+    return 0;
   } else {
     usage();
   }

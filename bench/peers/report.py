@@ -30,8 +30,10 @@ def kv_of(path):
 
 
 def measure(p, tag):
-    """Wall, memory, algorithm seconds and errors of one run (p = SIZE-SHAPE prefix)."""
+    """Wall, memory, algorithm seconds and errors of one run (p = SIZE-SHAPE prefix). A
+    filter-then-subsample chain (ss-fsubP) carries the best-width filter's time and memory."""
     wall, kib = open(f"{work}/{p}-{tag}.time").read().split()[:2]
+    wall, kib = float(wall), int(kib)
     t = load(f"{work}/{p}-{tag}-truth.json")["truth"]
     if tag.startswith("ss-"):
         sec = load(f"{work}/{p}-{tag}.json")["seconds"]
@@ -39,10 +41,25 @@ def measure(p, tag):
     else:
         kv = kv_of(f"{work}/{p}-{tag}.out")
         alg = float(kv["seconds"]) + float(kv.get("normal_seconds", 0))
+    if tag.startswith("ss-fsub"):
+        fw, fk = open(f"{work}/{p}-ss-gaussian-best.time").read().split()[:2]
+        wall, kib = wall + float(fw), max(kib, int(fk))
+        sec = load(f"{work}/{p}-ss-gaussian-best.json")["seconds"]
+        alg += sec["total"] - sec.get("read", 0) - sec.get("write", 0)
     d, a = t["distance"], t.get("normal_angle_deg") or {}
-    return {"wall": float(wall), "mem": int(kib) / 1024, "alg": alg, "count": d["count"],
+    flipped = (100.0 * a["flipped"] / a["count"]) if a.get("count") else None
+    return {"wall": wall, "mem": kib / 1024, "alg": alg, "count": d["count"],
             "rms": d["rms"], "rms_rel": d["rms_rel"], "max": d["max"],
-            "nrms": a.get("rms"), "nmax": a.get("max")}
+            "nrms": a.get("rms"), "nmax": a.get("max"), "nmed": a.get("median"),
+            "nflip": flipped}
+
+
+def normal_text(m):
+    """Median and RMS angle to the true normal, and the share pointing away from it (> 90°):
+    the RMS alone is ruled by the few flipped normals."""
+    if m["nrms"] is None:
+        return "- (none written)"
+    return f"{m['nmed']:.2f}° / {m['nrms']:.2f}° / {m['nflip']:.2f}%"
 
 
 def ratio(a, b):
@@ -50,8 +67,8 @@ def ratio(a, b):
 
 
 HEAD = ("| size | surface | method | points | wall s | algorithm s | peak MiB | RMS to truth "
-        "(of diagonal) | max to truth | normal error RMS / max | specstream:peer time (alg / "
-        "wall) | specstream:peer RMS |\n"
+        "(of diagonal) | max to truth | normal error median / RMS / flipped | specstream:peer time (alg / "
+        "wall) | specstream:peer RMS (subsampling: plain / filtered chain) |\n"
         "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
 
 rows_files = sorted(glob.glob(f"{work}/*-rows.tsv"), key=lambda f: int(os.path.basename(f).split("-")[0]))
@@ -83,7 +100,7 @@ for rf in rows_files:
         tables["smooth"].append(
             f"| {n/1e6:g} M | {shape} | *noisy input* (estimated normals) | {d['count']:,} | | | | "
             f"{d['rms']:.3g} ({d['rms_rel']*100:.3f}%) | {d['max']:.3g} | "
-            f"{a['rms']:.2f}° / {a['max']:.1f}° | | |")
+            f"{a['median']:.2f}° / {a['rms']:.2f}° / {100.0 * a['flipped'] / a['count']:.2f}% | | |")
         for task in ("smooth", "sub10", "sub5"):
             trows = [r for r in rows if r[0] == shape and r[1] == task]
             if not trows:
@@ -95,6 +112,10 @@ for rf in rows_files:
                 ref_tag = ("ss-gaussian-best" if any(r[2] == "ss-gaussian-best" for r in trows)
                            else "ss-gaussian")
             ref = measure(p, ref_tag)
+            # Subsampling peers are also set against the filter-then-subsample chain: WLOP
+            # denoises as it subsamples, the plain spectral subsampler does not.
+            chain = (measure(p, f"ss-f{task}")
+                     if task != "smooth" and any(r[2] == f"ss-f{task}" for r in trows) else None)
             for _, _, tag, label in trows:
                 m = measure(p, tag)
                 if tag.startswith("ss-"):
@@ -102,11 +123,11 @@ for rf in rows_files:
                 else:
                     rt = f"{ratio(ref['alg'], m['alg'])} / {ratio(ref['wall'], m['wall'])}"
                     rr = ratio(ref["rms"], m["rms"])
-                normal = (f"{m['nrms']:.2f}° / {m['nmax']:.1f}°" if m["nrms"] is not None else "-")
-                if task != "smooth" and not tag.startswith("ss-") and "voxel" not in tag:
-                    normal += " (kept)"
-                elif "voxel" in tag:
-                    normal += " (averaged)"
+                    if chain:
+                        rr += f" / {ratio(chain['rms'], m['rms'])}"
+                normal = normal_text(m)
+                if m["nrms"] is not None and task != "smooth" and not tag.startswith("ss-"):
+                    normal += " (averaged)" if "voxel" in tag else " (kept)"
                 tables[task].append(
                     f"| {n/1e6:g} M | {shape} | {label} | {m['count']:,} | {m['wall']:.1f} | "
                     f"{m['alg']:.2f} | {m['mem']:.0f} | {m['rms']:.3g} ({m['rms_rel']*100:.3f}%) | "
@@ -122,8 +143,8 @@ for rf in rows_files:
                     worse.append(f"RMS {ref['rms']:.3g} vs {m['rms']:.3g}")
                 if m["max"] < ref["max"]:
                     worse.append(f"max {ref['max']:.3g} vs {m['max']:.3g}")
-                if m["nrms"] is not None and ref["nrms"] is not None and m["nrms"] < ref["nrms"]:
-                    worse.append(f"normal RMS {ref['nrms']:.2f}° vs {m['nrms']:.2f}°")
+                if m["nmed"] is not None and ref["nmed"] is not None and m["nmed"] < ref["nmed"]:
+                    worse.append(f"normal median {ref['nmed']:.2f}° vs {m['nmed']:.2f}°")
                 if worse:
                     short.append(f"- {n/1e6:g} M {shape}, {task}, against {label}: " +
                                  "; ".join(worse) + ".")
@@ -139,25 +160,25 @@ for rf in rows_files:
         if n <= 1000000 and os.path.exists(ss_sweep):
             best = open(f"{work}/{shape}-ss-best.txt").read().strip()
             lines = [f"| {shape} | gaussian wavelength | wall s | algorithm s | RMS to truth | "
-                     "max to truth | normal RMS |", "|---|---:|---:|---:|---:|---:|---:|"]
+                     "max to truth | normal median / RMS |", "|---|---:|---:|---:|---:|---:|---:|"]
             for w, _rms in (l.split("\t") for l in open(ss_sweep) if l.strip()):
                 m = measure(p, "ss-gaussian" if w == "4s" else f"ss-gaussian-w{w}")
                 mark = " **(chosen)**" if w == best else ""
                 lines.append(f"| {n/1e6:g} M | {w}{mark} | {m['wall']:.1f} | {m['alg']:.2f} | "
-                             f"{m['rms']:.3g} | {m['max']:.3g} | {m['nrms']:.2f}° |")
+                             f"{m['rms']:.3g} | {m['max']:.3g} | {m['nmed']:.2f}° / {m['nrms']:.2f}° |")
             ss_sweeps.append("\n".join(lines))
         sweep_file = f"{work}/{shape}-mls-sweep.tsv"
         if n <= 1000000 and os.path.exists(sweep_file):
             best = open(f"{work}/{shape}-mls-best.txt").read().strip()
             lines = [f"| {shape} | radius (mean spacings) | radius (model units) | wall s | "
-                     "algorithm s | RMS to truth | max to truth | normal RMS |",
+                     "algorithm s | RMS to truth | max to truth | normal median / RMS |",
                      "|---|---:|---:|---:|---:|---:|---:|---:|"]
             for r, _rms in (l.split("\t") for l in open(sweep_file) if l.strip()):
                 m = measure(p, f"pcl-mls-r{r}")
                 kv = kv_of(f"{work}/{p}-pcl-mls-r{r}.out")
                 mark = " **(chosen)**" if r == best else ""
                 lines.append(f"| {n/1e6:g} M | {r}{mark} | {float(kv['radius']):.4g} | {m['wall']:.1f} | "
-                             f"{m['alg']:.2f} | {m['rms']:.3g} | {m['max']:.3g} | {m['nrms']:.2f}° |")
+                             f"{m['alg']:.2f} | {m['rms']:.3g} | {m['max']:.3g} | {m['nmed']:.2f}° / {m['nrms']:.2f}° |")
             kv = kv_of(f"{work}/{p}-pcl-mls-r{best}.out")
             sweeps.append(f"Mean spacing s = {float(kv['spacing']):.4g} (mean nearest-neighbour "
                           f"distance {float(kv['nn_mean']):.4g}).\n\n" + "\n".join(lines))
@@ -177,7 +198,7 @@ def version(pkg):
         return "?"
 
 
-machine = (f"{datetime.date.today()}, {cpu}, {os.cpu_count()} cores (shared with other jobs), "
+machine = (f"{datetime.date.today()}, {cpu}, {os.cpu_count()} cores, "
            f"{platform.system()} {platform.release()}; CGAL {version('libcgal-dev')}, "
            f"PCL {version('libpcl-dev')}, Open3D {version('python3-open3d')}")
 fields = {
