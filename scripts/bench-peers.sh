@@ -12,11 +12,17 @@
 #   PEERS_SHAPES    surfaces (default "bumpy-torus terrain bumpy-torus-blur")
 #   PEERS_SKIP      method tags not to run at sizes above 1M, e.g. "cgal-bilateral cgal-hierarchy"
 #   MLS_SWEEP       PCL MLS search radii in mean spacings, swept at sizes up to 1M (default
-#                   "2 3 4 6 8 12 16"); larger sizes reuse the best multiple found for that surface
+#                   "2 3 4 6 8 12 16 24 32"); larger sizes reuse the best multiple found for that
+#                   surface, capped at MLS_CAP spacings when set (the cost grows as r^2)
 #   SS_SWEEP        specstream gaussian wavelengths swept besides the default 4s, at sizes up to
 #                   1M (default "6s 8s 12s 16s 24s 32s"); larger sizes reuse the best one
-#   Both sweeps go up their list and stop at the first setting whose RMS distance to the truth
+#   WIENER_SWEEP    specstream Wiener noise levels in multiples of the generator's noise sigma,
+#                   swept at sizes up to 1M (default "1 1.5 2 3 4 6 8"), for denoising (blur=0) and,
+#                   on the blurred surface, restoring the known blur; larger sizes reuse the best
+#   The sweeps go up their list and stop at the first setting whose RMS distance to the truth
 #   is worse than the best so far (the error is unimodal in the width: less noise, more bias).
+#   A step whose TAG.time is already in BENCH_DIR is not run again, so an interrupted or
+#   extended run picks up where it was (remove BENCH_DIR, or the step's files, to redo it).
 #   PEERS_FIX_SIGNS=0    keep the signs `specstream normals --keep-orientation` gives
 #   PEERS_REPORT_ONLY=1  rewrite the tables from the results already in BENCH_DIR
 set -euo pipefail
@@ -28,7 +34,8 @@ work=${BENCH_DIR:-/tmp/specstream-peers}
 sizes=("$@"); [ ${#sizes[@]} -eq 0 ] && sizes=(1000000)
 shapes=${PEERS_SHAPES:-"bumpy-torus terrain bumpy-torus-blur"}
 skip=" ${PEERS_SKIP:-} "
-mls_sweep=${MLS_SWEEP:-"2 3 4 6 8 12 16"}
+mls_sweep=${MLS_SWEEP:-"2 3 4 6 8 12 16 24 32"}
+wiener_sweep=${WIENER_SWEEP:-"1 1.5 2 3 4 6 8"}
 ss_sweep=${SS_SWEEP:-"6s 8s 12s 16s 24s 32s"}
 noise=0.002
 blur=0.01
@@ -63,8 +70,18 @@ o3d="/usr/bin/python3 $root/bench/peers/open3d_peer.py"
 # stdout into TAG.out.
 timed() {
   local tag=$1; shift
+  if [ -f "$work/$tag.time" ] && [ "$(wc -w < "$work/$tag.time")" -ge 2 ]; then
+    echo "  $(date +%T) $tag (done before)" >&2
+    return
+  fi
   echo "  $(date +%T) $tag" >&2
-  /usr/bin/time -f "%e %M" -o "$work/$tag.time" "$@" > "$work/$tag.out"
+  /usr/bin/time -f "%e %M" -o "$work/$tag.time.tmp" "$@" > "$work/$tag.out"
+  mv "$work/$tag.time.tmp" "$work/$tag.time"
+}
+# truth TAG: distances of TAG.ply to the generated surface, into TAG-truth.json (once).
+truth() {
+  [ "$work/$1-truth.json" -nt "$work/$1.ply" ] && return
+  $ss -q compare "$work/$1.ply" --truth "$gen" --json > "$work/$1-truth.json"
 }
 # skipped N TAG: true when TAG is listed in PEERS_SKIP and N is above 1M.
 skipped() { [ "$1" -gt 1000000 ] && [[ "$skip" == *" $2 "* ]]; }
@@ -107,14 +124,13 @@ for n in "${sizes[@]}"; do
     # specstream's filter width, swept like PCL's radius (the default 4s plus SS_SWEEP); the
     # best RMS distance to the truth is the row the peers are set against.
     if [ "$n" -le 1000000 ] || [ ! -f "$work/$shape-ss-best.txt" ]; then
-      $ss -q compare "$work/$p-ss-gaussian.ply" --truth "$gen" --json > "$work/$p-ss-gaussian-truth.json"
+      truth "$p-ss-gaussian"
       best_rms=$(rms_of "$work/$p-ss-gaussian-truth.json")
       printf '4s\t%s\n' "$best_rms" > "$work/$shape-ss-sweep.tsv"
       for w in $ss_sweep; do
         timed "$p-ss-gaussian-w$w" $ss -q filter "$in" "$work/$p-ss-gaussian-w$w.ply" \
           --filter "gaussian:wavelength=$w" --report "$work/$p-ss-gaussian-w$w.json"
-        $ss -q compare "$work/$p-ss-gaussian-w$w.ply" --truth "$gen" --json \
-          > "$work/$p-ss-gaussian-w$w-truth.json"
+        truth "$p-ss-gaussian-w$w"
         r=$(rms_of "$work/$p-ss-gaussian-w$w-truth.json")
         printf '%s\t%s\n' "$w" "$r" >> "$work/$shape-ss-sweep.tsv"
         if worse "$r" "$best_rms"; then break; fi
@@ -131,14 +147,53 @@ for n in "${sizes[@]}"; do
     fi
     row "$shape" smooth ss-gaussian-best "specstream filter gaussian:wavelength=$best (best of sweep)"
     tags+=(ss-gaussian-best)
-    if [ "$shape" != "$base" ]; then
-      # Restoration with the generator's blur width (model units = W x diagonal).
-      bsig=$(python3 -c "import json; d=json.load(open('$work/$p-input-truth.json'))['truth']['distance']; print('%.6g' % ($blur * d['rms'] / d['rms_rel']))")
-      timed "$p-ss-wiener" $ss -q filter "$in" "$work/$p-ss-wiener.ply" \
-        --filter "wiener:blur=$bsig" --report "$work/$p-ss-wiener.json"
-      row "$shape" smooth ss-wiener "specstream filter wiener:blur=$bsig (known blur)"
-      tags+=(ss-wiener)
-    fi
+    # Wiener: the generator's noise sigma (model units = NOISE x diagonal) known, as the blur
+    # is; noise=auto reads the noise floor off each patch's highest frequencies, where the
+    # scattered-data approximation has damped it, and the default row shows what that gives.
+    # The level is swept in multiples of sigma like the widths (the white-noise model of the
+    # filter does not see that the approximation also colours the noise, docs/benchmarks/peers.md).
+    diag=$(python3 -c "import json; d=json.load(open('$work/$p-input-truth.json'))['truth']['distance']; print('%.9g' % (d['rms'] / d['rms_rel']))")
+    nsig=$(python3 -c "print('%.6g' % ($noise * $diag))")
+    bsig=$(python3 -c "print('%.6g' % ($blur * $diag))")
+    modes="d"; [ "$shape" != "$base" ] && modes="d r"
+    for mode in $modes; do
+      bl=0; what="denoising, blur=0"
+      [ "$mode" = r ] && { bl=$bsig; what="restoring the known blur"; }
+      if [ "$mode" = r ]; then
+        timed "$p-ss-wiener" $ss -q filter "$in" "$work/$p-ss-wiener.ply" \
+          --filter "wiener:blur=$bsig" --report "$work/$p-ss-wiener.json"
+        row "$shape" smooth ss-wiener "specstream filter wiener:blur=$bsig (known blur, noise=auto)"
+        tags+=(ss-wiener)
+      fi
+      if [ "$n" -le 1000000 ] || [ ! -f "$work/$shape-wiener-$mode-best.txt" ]; then
+        : > "$work/$shape-wiener-$mode-sweep.tsv"
+        best_rms=1e300
+        for km in $wiener_sweep; do  # (not k: that is CGAL's neighbour count)
+          t=ss-wiener-$mode-k$km
+          timed "$p-$t" $ss -q filter "$in" "$work/$p-$t.ply" \
+            --filter "wiener:blur=$bl,noise=$(python3 -c "print('%.6g' % ($km * $nsig))")" \
+            --report "$work/$p-$t.json"
+          truth "$p-$t"
+          r=$(rms_of "$work/$p-$t-truth.json")
+          printf '%s\t%s\n' "$km" "$r" >> "$work/$shape-wiener-$mode-sweep.tsv"
+          if worse "$r" "$best_rms"; then break; fi
+          best_rms=$r
+        done
+        best=$(sort -t$'\t' -k2,2g "$work/$shape-wiener-$mode-sweep.tsv" | head -1 | cut -f1)
+        for f in ply out time json; do
+          cp "$work/$p-ss-wiener-$mode-k$best.$f" "$work/$p-ss-wiener-$mode-best.$f"
+        done
+        echo "$best" > "$work/$shape-wiener-$mode-best.txt"
+      else
+        best=$(cat "$work/$shape-wiener-$mode-best.txt")
+        timed "$p-ss-wiener-$mode-best" $ss -q filter "$in" "$work/$p-ss-wiener-$mode-best.ply" \
+          --filter "wiener:blur=$bl,noise=$(python3 -c "print('%.6g' % ($best * $nsig))")" \
+          --report "$work/$p-ss-wiener-$mode-best.json"
+      fi
+      row "$shape" smooth ss-wiener-$mode-best \
+        "specstream filter wiener:blur=$bl,noise=${best}σ ($what, best of sweep)"
+      tags+=(ss-wiener-$mode-best)
+    done
     if ! skipped "$n" cgal-jet; then
       timed "$p-cgal-jet" $cgal jet_smooth "$in" "$work/$p-cgal-jet.ply" --k $k
       row "$shape" smooth cgal-jet "CGAL jet_smooth k=$k + jet normals"; tags+=(cgal-jet)
@@ -149,14 +204,14 @@ for n in "${sizes[@]}"; do
       row "$shape" smooth cgal-bilateral "CGAL bilateral k=$k, 25°, 3 it."; tags+=(cgal-bilateral)
     fi
     if ! skipped "$n" pcl-mls; then
+      capped=""
       if [ "$n" -le 1000000 ] || [ ! -f "$work/$shape-mls-best.txt" ]; then
         # Radius sweep in mean spacings; the best RMS distance to the truth is the PCL row.
         : > "$work/$shape-mls-sweep.tsv"
         best_rms=1e300
         for r in $mls_sweep; do
           timed "$p-pcl-mls-r$r" $pcl mls "$in" "$work/$p-pcl-mls-r$r.ply" --radius-spacings "$r"
-          $ss -q compare "$work/$p-pcl-mls-r$r.ply" --truth "$gen" --json \
-            > "$work/$p-pcl-mls-r$r-truth.json"
+          truth "$p-pcl-mls-r$r"
           rr=$(rms_of "$work/$p-pcl-mls-r$r-truth.json")
           printf '%s\t%s\n' "$r" "$rr" >> "$work/$shape-mls-sweep.tsv"
           if worse "$rr" "$best_rms"; then break; fi
@@ -167,9 +222,12 @@ for n in "${sizes[@]}"; do
         echo "$best" > "$work/$shape-mls-best.txt"
       else
         best=$(cat "$work/$shape-mls-best.txt" 2>/dev/null || echo 4)
+        if [ -n "${MLS_CAP:-}" ] && worse "$best" "$MLS_CAP"; then
+          capped=" (capped; best at 1 M: $(cat "$work/$shape-mls-best.txt"))"; best=$MLS_CAP
+        fi
         timed "$p-pcl-mls" $pcl mls "$in" "$work/$p-pcl-mls.ply" --radius-spacings "$best"
       fi
-      row "$shape" smooth pcl-mls "PCL MLS r=${best}s, order 2"; tags+=(pcl-mls)
+      row "$shape" smooth pcl-mls "PCL MLS r=${best}s, order 2${capped:-}"; tags+=(pcl-mls)
     fi
     # --- Subsampling to 10% and 5%, the peers at the count specstream produced ---
     for pct in 10 5; do
@@ -203,9 +261,7 @@ for n in "${sizes[@]}"; do
         --target "$count"
       row "$shape" $t o3d-uniform-$t "Open3D uniform_down_sample"; tags+=(o3d-uniform-$t)
     done
-    for m in "${tags[@]}"; do
-      $ss -q compare "$work/$p-$m.ply" --truth "$gen" --json > "$work/$p-$m-truth.json"
-    done
+    for m in "${tags[@]}"; do truth "$p-$m"; done
   done
   uptime > "$work/$n-uptime-end.txt"
 done

@@ -109,8 +109,10 @@ for rf in rows_files:
             # radius is), else against its default.
             ref_tag = f"ss-{task}"
             if task == "smooth":
-                ref_tag = ("ss-gaussian-best" if any(r[2] == "ss-gaussian-best" for r in trows)
-                           else "ss-gaussian")
+                # The best of specstream's swept smoothers (gaussian width, Wiener noise level).
+                cands = [r[2] for r in trows if r[2] in ("ss-gaussian-best", "ss-wiener-d-best",
+                                                         "ss-wiener-r-best")] or ["ss-gaussian"]
+                ref_tag = min(cands, key=lambda t: measure(p, t)["rms"])
             ref = measure(p, ref_tag)
             # Subsampling peers are also set against the filter-then-subsample chain: WLOP
             # denoises as it subsamples, the plain spectral subsampler does not.
@@ -118,6 +120,8 @@ for rf in rows_files:
                      if task != "smooth" and any(r[2] == f"ss-f{task}" for r in trows) else None)
             for _, _, tag, label in trows:
                 m = measure(p, tag)
+                if tag == ref_tag and task == "smooth":
+                    label += " **(reference)**"
                 if tag.startswith("ss-"):
                     rt, rr = "", ""
                 else:
@@ -156,6 +160,19 @@ for rf in rows_files:
             extra = f", {float(kv['leaf_spacings']):.2f} mean spacings" if "leaf_spacings" in kv else ""
             params.append(f"- {n/1e6:g} M {shape} {task} {label}: parameter {float(kv['param']):.6g}"
                           f"{extra} after {kv['probes']} probes ({kv['search_seconds']} s of search)")
+        for mode, what in (("d", "denoising, blur=0"), ("r", "restoring the known blur")):
+            wf = f"{work}/{shape}-wiener-{mode}-sweep.tsv"
+            if n > 1000000 or not os.path.exists(wf):
+                continue
+            best = open(f"{work}/{shape}-wiener-{mode}-best.txt").read().strip()
+            lines = [f"| {shape} | Wiener noise ({what}) | wall s | algorithm s | RMS to truth | "
+                     "max to truth | normal median / RMS |", "|---|---:|---:|---:|---:|---:|---:|"]
+            for kk, _rms in (l.split("\t") for l in open(wf) if l.strip()):
+                m = measure(p, f"ss-wiener-{mode}-k{kk}")
+                mark = " **(chosen)**" if kk == best else ""
+                lines.append(f"| {n/1e6:g} M | {kk}σ{mark} | {m['wall']:.1f} | {m['alg']:.2f} | "
+                             f"{m['rms']:.3g} | {m['max']:.3g} | {m['nmed']:.2f}° / {m['nrms']:.2f}° |")
+            ss_sweeps.append("\n".join(lines))
         ss_sweep = f"{work}/{shape}-ss-sweep.tsv"
         if n <= 1000000 and os.path.exists(ss_sweep):
             best = open(f"{work}/{shape}-ss-best.txt").read().strip()
