@@ -83,8 +83,11 @@ truth() {
   [ "$work/$1-truth.json" -nt "$work/$1.ply" ] && return
   $ss -q compare "$work/$1.ply" --truth "$gen" --json > "$work/$1-truth.json"
 }
-# skipped N TAG: true when TAG is listed in PEERS_SKIP and N is above 1M.
-skipped() { [ "$1" -gt 1000000 ] && [[ "$skip" == *" $2 "* ]]; }
+# skipped N TAG: true when TAG is listed in PEERS_SKIP and N is above 1M, unless this surface's
+# run of it is already in BENCH_DIR (then its row stays in the tables).
+skipped() {
+  [ "$1" -gt 1000000 ] && [[ "$skip" == *" $2 "* ]] && ! ls "$work/$p-$2"*.time >/dev/null 2>&1
+}
 rms_of() { python3 -c "import json; print(json.load(open('$1'))['truth']['distance']['rms'])"; }
 count_of() { python3 -c "import json; print(json.load(open('$1'))['points_out'])"; }
 # worse RMS BEST: true when RMS is above BEST (the sweep has passed its best width).
