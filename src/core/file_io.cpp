@@ -46,12 +46,29 @@ int parse_errno(const std::string& s) {
   if (s == "EDQUOT") return EDQUOT;
   if (s == "EACCES") return EACCES;
   if (s == "EINTR") return EINTR;
+  if (s == "short") return kShortTransfer;
   return std::atoi(s.c_str());
+}
+
+// SPECSTREAM_FAULT_COUNTS=FILE: at exit, "open N read N ..." of the calls this process made, so
+// a sweep knows how far its N goes (a failure some caller tolerates does not end it).
+void write_fault_counts() {
+  const char* path = std::getenv("SPECSTREAM_FAULT_COUNTS");
+  if (!path || !*path) return;
+  FaultState& s = faults();
+  std::lock_guard lock(s.mutex);
+  static const char* names[] = {"open", "read", "write", "fsync", "rename", "truncate"};
+  if (FILE* f = std::fopen(path, "w")) {
+    for (int k = 0; k < FaultState::kOps; ++k)
+      std::fprintf(f, "%s %llu\n", names[k], static_cast<unsigned long long>(s.counts[k]));
+    std::fclose(f);
+  }
 }
 
 void load_env_locked(FaultState& s) {
   if (s.env_loaded) return;
   s.env_loaded = true;
+  if (const char* c = std::getenv("SPECSTREAM_FAULT_COUNTS"); c && *c) std::atexit(write_fault_counts);
   const char* spec = std::getenv("SPECSTREAM_FAULT");
   if (!spec || !*spec) return;
   std::string text(spec);
@@ -81,8 +98,24 @@ int fault_check(Op op) {
   load_env_locked(s);
   const int k = static_cast<int>(op);
   const uint64_t n = ++s.counts[k];
-  if (s.nth[k] != 0 && (n == s.nth[k] || (s.persistent[k] && n > s.nth[k]))) return s.err[k];
+  // A persistent EINTR would retry for ever: interruptions are one-shot.
+  const bool again = s.persistent[k] && s.err[k] != EINTR;
+  if (s.nth[k] != 0 && (n == s.nth[k] || (again && n > s.nth[k]))) return s.err[k];
   return 0;
+}
+
+// The byte count a read or write call passes to the kernel: all of `n`, or half of it when a
+// short transfer is injected. False when an interruption is injected (the caller retries, as
+// after a real EINTR). Any other injected fault is thrown.
+bool transfer_size(Op op, size_t& n, const char* what, const std::string& path) {
+  const int e = fault_check(op);
+  if (e == 0) return true;
+  if (e == EINTR) return false;
+  if (e == kShortTransfer) {
+    n = std::max<size_t>(1, n / 2);
+    return true;
+  }
+  throw IoError(what, path, e);
 }
 
 // ---- simulated power loss --------------------------------------------------------------------
@@ -840,9 +873,10 @@ void close_fd(int fd) {
 }
 
 size_t read_some(int fd, void* dst, size_t n, const std::string& path) {
-  if (int e = fault_check(Op::Read)) throw IoError("read", path, e);
   for (;;) {
-    ssize_t r = ::read(fd, dst, n);
+    size_t len = n;
+    if (!transfer_size(Op::Read, len, "read", path)) continue;
+    ssize_t r = ::read(fd, dst, len);
     if (r >= 0) return static_cast<size_t>(r);
     if (errno != EINTR) throw IoError("read", path, errno);
   }
@@ -853,8 +887,9 @@ void write_all(int fd, const void* src, size_t n, const std::string& path) {
   if (power_armed()) [[unlikely]] pl.emplace().begin_write(fd, n, std::nullopt, path);
   const char* p = static_cast<const char*>(src);
   while (n > 0) {
-    if (int e = fault_check(Op::Write)) throw IoError("write", path, e);
-    ssize_t w = ::write(fd, p, n);
+    size_t len = n;
+    if (!transfer_size(Op::Write, len, "write", path)) continue;
+    ssize_t w = ::write(fd, p, len);
     if (w < 0) {
       if (errno == EINTR) continue;
       throw IoError("write", path, errno);
@@ -871,8 +906,9 @@ void pwrite_all(int fd, const void* src, size_t n, uint64_t offset, const std::s
   if (power_armed()) [[unlikely]] pl.emplace().begin_write(fd, n, offset, path);
   const char* p = static_cast<const char*>(src);
   while (n > 0) {
-    if (int e = fault_check(Op::Write)) throw IoError("write", path, e);
-    ssize_t w = ::pwrite(fd, p, n, static_cast<off_t>(offset));
+    size_t len = n;
+    if (!transfer_size(Op::Write, len, "write", path)) continue;
+    ssize_t w = ::pwrite(fd, p, len, static_cast<off_t>(offset));
     if (w < 0) {
       if (errno == EINTR) continue;
       throw IoError("write", path, errno);
@@ -888,8 +924,9 @@ void pwrite_all(int fd, const void* src, size_t n, uint64_t offset, const std::s
 void pread_all(int fd, void* dst, size_t n, uint64_t offset, const std::string& path) {
   char* p = static_cast<char*>(dst);
   while (n > 0) {
-    if (int e = fault_check(Op::Read)) throw IoError("read", path, e);
-    ssize_t r = ::pread(fd, p, n, static_cast<off_t>(offset));
+    size_t len = n;
+    if (!transfer_size(Op::Read, len, "read", path)) continue;
+    ssize_t r = ::pread(fd, p, len, static_cast<off_t>(offset));
     if (r < 0) {
       if (errno == EINTR) continue;
       throw IoError("read", path, errno);

@@ -15,6 +15,7 @@
 #include <filesystem>
 #include <fstream>
 #include <map>
+#include <sstream>
 #include <nlohmann/json.hpp>
 #include <random>
 #include <thread>
@@ -257,8 +258,13 @@ TEST(Resume, KilledAtRandomMomentsOfEveryPhaseGivesByteIdenticalOutput) {
 // ENOSPC for writes), for N = 1, 2, ... over every such call of a small job (sampled for the
 // kinds with thousands of calls). Each failure is one clear error naming the file and the
 // operation, exit code 1; a resume without the fault then completes byte-identically.
+// R4: every fsync and rename call failed in turn, open / write / read at N = 1..16 and then
+// growing by half, one-shot and persistent, EIO / ENOSPC / EDQUOT; then EINTR and short
+// transfers, which must change nothing. SPECSTREAM_FAULT_LONG=1 runs the plan's long size (a
+// 200,000 point job) with the same schedule.
 TEST(Resume, EveryInjectedIoFailureIsAClearErrorAndTheResumeCompletesIdentically) {
-  Fixture f = make_fixture("faults", 12000);
+  const bool long_size = std::getenv("SPECSTREAM_FAULT_LONG") != nullptr;
+  Fixture f = make_fixture("faults", long_size ? 200000 : 12000);
   const std::vector<std::string> small = {"--unit-points", "8192", "--block-points", "4096"};
   auto args = [&](const fs::path& out, const fs::path& job) {
     auto a = f.args(out, job);
@@ -277,15 +283,43 @@ TEST(Resume, EveryInjectedIoFailureIsAClearErrorAndTheResumeCompletesIdentically
     const char* err;
     uint64_t step_growth;  // 0: every N; else N grows geometrically past 16
   };
-  const std::vector<Kind> kinds = {{"fsync", "EIO", 0},      {"rename", "EIO", 0},
+  const std::vector<Kind> kinds = {{"fsync", "EIO", 0},
+                                   {"rename", "EIO", 0},
                                    {"open", "EIO", 1},
-                                   {"write", "ENOSPC", 1},    {"read", "EIO", 1}};
+                                   {"write", "ENOSPC", 1},
+                                   {"read", "EIO", 1},
+                                   {"write", "EDQUOT", 1},
+                                   {"write", "ENOSPC:persistent", 1},
+                                   {"fsync", "EIO:persistent", 1},
+                                   {"read", "EIO:persistent", 1}};
   const fs::path out = f.dir / "out.ply", job = f.dir / "out.job";
+  // How many calls of each op one uninterrupted job makes: each sweep goes through all of them
+  // (a failure some caller tolerates, as a checkpoint it cannot read, is not the end of it).
+  std::map<std::string, uint64_t> calls;
+  {
+    const fs::path counts = f.dir / "counts.txt";
+    fs::remove(out);
+    fs::remove_all(job);
+    Child c(args(out, job), {{"SPECSTREAM_FAULT_COUNTS", counts.string()}}, f.dir / "log.txt");
+    ASSERT_EQ(c.wait(), 0) << slurp(f.dir / "log.txt");
+    ASSERT_EQ(slurp(out), ref_bytes);
+    std::istringstream in(slurp(counts));
+    std::string op;
+    uint64_t n = 0;
+    while (in >> op >> n) calls[op] = n;
+    std::printf("one job makes:");
+    for (const auto& [o, n2] : calls) std::printf(" %s %llu", o.c_str(), (unsigned long long)n2);
+    std::printf(" calls\n");
+    ASSERT_GT(calls["write"], 0u);
+  }
+  int tolerated = 0;
   int failures = 0, survived = 0;
   for (const Kind& k : kinds) {
     int failed_here = 0;
     uint64_t n = 1;
-    for (int guard = 0; guard < 400; ++guard) {
+    for (; n <= calls[k.op];
+         n = (k.step_growth && n >= (kSanitized ? 4u : 16u)) ? n + n / 2
+                                                             : n + (kSanitized ? 3 : 1)) {
       fs::remove(out);
       fs::remove_all(job);
       Child c(args(out, job), {{"SPECSTREAM_FAULT", std::string(k.op) + ":" + std::to_string(n) +
@@ -294,9 +328,11 @@ TEST(Resume, EveryInjectedIoFailureIsAClearErrorAndTheResumeCompletesIdentically
       const int code = c.wait();
       const std::string log = slurp(f.dir / "log.txt");
       if (code == 0) {
-        // Past the last call of this kind: the run did not see the fault.
-        EXPECT_EQ(slurp(out), ref_bytes) << k.op << " " << n;
-        break;
+        // A caller tolerated the failure (a checkpoint or a size guess it could not read is
+        // made again or estimated): the output must still be the uninterrupted one.
+        EXPECT_EQ(slurp(out), ref_bytes) << k.op << ":" << n << ":" << k.err;
+        ++tolerated;
+        continue;
       }
       ++failures;
       ++failed_here;
@@ -321,14 +357,47 @@ TEST(Resume, EveryInjectedIoFailureIsAClearErrorAndTheResumeCompletesIdentically
       } else {
         ADD_FAILURE() << "resume after " << k.op << ":" << n << " differs";
       }
-      n = (k.step_growth && n >= (kSanitized ? 4u : 16u)) ? n + n / 2 : n + (kSanitized ? 3 : 1);
     }
-    std::printf("  %-8s %3d injected failures, each resumed\n", k.op, failed_here);
+    std::printf("  %-8s %-18s %3d injected failures, each resumed\n", k.op, k.err,
+                failed_here);
     EXPECT_GT(failed_here, 0) << "no " << k.op << " call was ever failed";
   }
-  std::printf("%d injected I/O failures: %d resumed to byte-identical output\n", failures,
-              survived);
+  std::printf("%d injected I/O failures: %d resumed to byte-identical output; %d more were "
+              "tolerated by their caller, with byte-identical output\n",
+              failures, survived, tolerated);
   EXPECT_EQ(survived, failures);
+
+  // Transient faults: an interrupted call (EINTR) is retried and a short transfer continued,
+  // so the job succeeds at every N with the uninterrupted bytes and nothing to resume.
+  const std::vector<std::pair<const char*, const char*>> transient = {
+      {"write", "EINTR"}, {"write", "short"}, {"write", "short:persistent"},
+      {"read", "EINTR"},  {"read", "short"},  {"read", "short:persistent"}};
+  int transient_runs = 0, transient_ok = 0;
+  for (const auto& [op, err] : transient) {
+    ASSERT_GT(calls[op], 1u) << op;
+    int here = 0;
+    for (uint64_t n = 1; n <= calls[op];
+         n = n >= (kSanitized ? 4u : 16u) ? n + n / 2 : n + (kSanitized ? 3 : 1)) {
+      fs::remove(out);
+      fs::remove_all(job);
+      Child c(args(out, job), {{"SPECSTREAM_FAULT", std::string(op) + ":" + std::to_string(n) +
+                                                       ":" + err}},
+              f.dir / "log.txt");
+      const int code = c.wait();
+      ++transient_runs;
+      ++here;
+      EXPECT_EQ(code, 0) << op << ":" << n << ":" << err << "\n" << slurp(f.dir / "log.txt");
+      if (code == 0 && slurp(out) == ref_bytes) {
+        ++transient_ok;
+      } else {
+        ADD_FAILURE() << op << ":" << n << ":" << err << " changed the output";
+      }
+    }
+    std::printf("  %-8s %-18s %3d runs, each byte-identical\n", op, err, here);
+  }
+  std::printf("%d runs with EINTR or short transfers injected: %d byte-identical, 0 resumed\n",
+              transient_runs, transient_ok);
+  EXPECT_EQ(transient_ok, transient_runs);
 }
 
 namespace {

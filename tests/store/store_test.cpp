@@ -11,6 +11,8 @@
 #include <chrono>
 #include <cmath>
 #include <cstdio>
+#include <cstdlib>
+#include <cstring>
 #include <filesystem>
 #include <fstream>
 #include <random>
@@ -416,13 +418,29 @@ TEST(StoreWriter, RefusesNonStoresAndReplacesOnlyWhenAsked) {
 
 // ---- integrity -----------------------------------------------------------------------------
 
+// SPECSTREAM_STORE_FLIPS=all makes EveryRandomBitFlipIsDetected flip every bit of both files
+// instead of 1,200 seeded ones (the reliability plan's R10); "all:N" does so on a store of N
+// points (the plan's long size: about 40,000 points make a 1 MiB store).
+struct FlipPlan {
+  bool exhaustive = false;
+  size_t points = 3000;
+};
+FlipPlan flip_plan() {
+  FlipPlan plan;
+  const char* e = std::getenv("SPECSTREAM_STORE_FLIPS");
+  if (!e || std::string(e).rfind("all", 0) != 0) return plan;
+  plan.exhaustive = true;
+  if (const char* colon = std::strchr(e, ':')) plan.points = std::strtoull(colon + 1, nullptr, 10);
+  return plan;
+}
+
 class StoreIntegrity : public ::testing::Test {
  protected:
   void SetUp() override {
     dir_ = fresh("integrity");
     WriterOptions opt;
     opt.chunk_points = 500;
-    write_store(dir_, make_points(3000, 42), kAll, opt);
+    write_store(dir_, make_points(flip_plan().points, 42), kAll, opt);
     points_ = slurp(dir_ + "/points.bin");
     manifest_ = slurp(dir_ + "/manifest.bin");
   }
@@ -437,15 +455,24 @@ class StoreIntegrity : public ::testing::Test {
 TEST_F(StoreIntegrity, EveryRandomBitFlipIsDetected) {
   ASSERT_EQ(read_everything(dir_), "");
   std::mt19937_64 rng(2024);
-  int tried = 0, by_read = 0, by_verify = 0;
+  const FlipPlan plan = flip_plan();
+  uint64_t tried = 0, by_read = 0, by_verify = 0;
   for (int file = 0; file < 2; ++file) {
     const std::string name = file == 0 ? "points.bin" : "manifest.bin";
     const std::vector<uint8_t>& orig = file == 0 ? points_ : manifest_;
-    for (int t = 0; t < 600; ++t) {
-      std::vector<uint8_t> bytes = orig;
-      const size_t at = rng() % bytes.size();
-      bytes[at] ^= uint8_t(1u << (rng() % 8));
-      spit(dir_ + "/" + name, bytes);
+    const uint64_t flips = plan.exhaustive ? uint64_t(orig.size()) * 8 : 600;
+    const std::string path = dir_ + "/" + name;
+    // One byte written in place and put back: a whole-file copy per flip would cost more
+    // than the reads being tested on the long size.
+    const auto put = [&](size_t at, uint8_t v) {
+      const int fd = ::open(path.c_str(), O_WRONLY | O_CLOEXEC);
+      ASSERT_GE(fd, 0) << path;
+      ASSERT_EQ(::pwrite(fd, &v, 1, off_t(at)), 1);
+      ::close(fd);
+    };
+    for (uint64_t t = 0; t < flips; ++t) {
+      const size_t at = plan.exhaustive ? size_t(t / 8) : size_t(rng() % orig.size());
+      put(at, uint8_t(orig[at] ^ uint8_t(1u << (plan.exhaustive ? t % 8 : rng() % 8))));
       ++tried;
       const std::string e1 = read_everything(dir_), e2 = verify_everything(dir_);
       if (!e1.empty()) ++by_read;
@@ -457,11 +484,14 @@ TEST_F(StoreIntegrity, EveryRandomBitFlipIsDetected) {
       if (file == 0 && at >= format::kPointsHeaderBytes) {
         EXPECT_NE(e1.find("chunk "), std::string::npos) << e1;
       }
-      spit(dir_ + "/" + name, orig);
+      put(at, orig[at]);
     }
   }
-  std::printf("[ metric ] bit flips: %d tried, %d detected by reads, %d by verify\n", tried,
-              by_read, by_verify);
+  std::printf("[ metric ] bit flips (%s, points.bin %zu B, manifest.bin %zu B): %llu tried, "
+              "%llu detected by reads, %llu by verify\n",
+              plan.exhaustive ? "every bit" : "seeded", points_.size(), manifest_.size(),
+              (unsigned long long)tried, (unsigned long long)by_read,
+              (unsigned long long)by_verify);
   EXPECT_EQ(by_read, tried);
   EXPECT_EQ(by_verify, tried);
 }

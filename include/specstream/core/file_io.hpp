@@ -46,6 +46,12 @@ enum class Op { Open, Read, Write, Fsync, Rename, Truncate };
 // SPECSTREAM_FAULT="write:3:ENOSPC[:persistent]" (op names: open read write fsync rename
 // truncate;
 // errno names ENOSPC EIO EDQUOT EACCES, or a number) so end-to-end tests can arm a child.
+// Two faults are transient, as the kernel's are, and a correct caller never sees them: EINTR
+// (the read or write is interrupted before moving a byte, and retried; always one-shot) and
+// kShortTransfer, "short" in the environment (the read or write moves only half the bytes
+// asked, at least one; with `persistent`, every later one too). Only read and write take them.
+// SPECSTREAM_FAULT_COUNTS=FILE writes the number of calls of each op to FILE at exit.
+constexpr int kShortTransfer = -2;
 void arm_fault(Op op, uint64_t nth, int err = EIO, bool persistent = false);
 void disarm_faults();
 // Number of calls of `op` seen since the last arm/disarm (lets tests enumerate sites).
