@@ -90,8 +90,21 @@ skipped() {
 }
 rms_of() { python3 -c "import json; print(json.load(open('$1'))['truth']['distance']['rms'])"; }
 count_of() { python3 -c "import json; print(json.load(open('$1'))['points_out'])"; }
-# worse RMS BEST: true when RMS is above BEST (the sweep has passed its best width).
+# worse A B: true when the number A is above B.
 worse() { python3 -c "import sys; sys.exit(0 if float('$1') > float('$2') else 1)"; }
+# swept TAG SETTING FILE: one step of a sweep. Measures TAG against the truth and appends
+# "SETTING rms" to FILE; false once the sweep has passed its best (the rms is above best_rms,
+# the best so far, which it updates otherwise).
+swept() {
+  truth "$p-$1"
+  local r; r=$(rms_of "$work/$p-$1-truth.json")
+  printf '%s	%s
+' "$2" "$r" >> "$3"
+  worse "$r" "$best_rms" && return 1
+  best_rms=$r
+}
+# best_of FILE: the setting of a sweep file's lowest rms.
+best_of() { sort -t$'\t' -k2,2g "$1" | head -1 | cut -f1; }
 
 for n in "${sizes[@]}"; do
   [ -n "${PEERS_REPORT_ONLY:-}" ] && break
@@ -133,13 +146,9 @@ for n in "${sizes[@]}"; do
       for w in $ss_sweep; do
         timed "$p-ss-gaussian-w$w" $ss -q filter "$in" "$work/$p-ss-gaussian-w$w.ply" \
           --filter "gaussian:wavelength=$w" --report "$work/$p-ss-gaussian-w$w.json"
-        truth "$p-ss-gaussian-w$w"
-        r=$(rms_of "$work/$p-ss-gaussian-w$w-truth.json")
-        printf '%s\t%s\n' "$w" "$r" >> "$work/$shape-ss-sweep.tsv"
-        if worse "$r" "$best_rms"; then break; fi
-        best_rms=$r
+        swept "ss-gaussian-w$w" "$w" "$work/$shape-ss-sweep.tsv" || break
       done
-      best=$(sort -t$'\t' -k2,2g "$work/$shape-ss-sweep.tsv" | head -1 | cut -f1)
+      best=$(best_of "$work/$shape-ss-sweep.tsv")
       src=ss-gaussian; [ "$best" != 4s ] && src=ss-gaussian-w$best
       for f in ply out time json; do cp "$work/$p-$src.$f" "$work/$p-ss-gaussian-best.$f"; done
       echo "$best" > "$work/$shape-ss-best.txt"
@@ -176,13 +185,9 @@ for n in "${sizes[@]}"; do
           timed "$p-$t" $ss -q filter "$in" "$work/$p-$t.ply" \
             --filter "wiener:blur=$bl,noise=$(python3 -c "print('%.6g' % ($km * $nsig))")" \
             --report "$work/$p-$t.json"
-          truth "$p-$t"
-          r=$(rms_of "$work/$p-$t-truth.json")
-          printf '%s\t%s\n' "$km" "$r" >> "$work/$shape-wiener-$mode-sweep.tsv"
-          if worse "$r" "$best_rms"; then break; fi
-          best_rms=$r
+          swept "$t" "$km" "$work/$shape-wiener-$mode-sweep.tsv" || break
         done
-        best=$(sort -t$'\t' -k2,2g "$work/$shape-wiener-$mode-sweep.tsv" | head -1 | cut -f1)
+        best=$(best_of "$work/$shape-wiener-$mode-sweep.tsv")
         for f in ply out time json; do
           cp "$work/$p-ss-wiener-$mode-k$best.$f" "$work/$p-ss-wiener-$mode-best.$f"
         done
@@ -214,13 +219,9 @@ for n in "${sizes[@]}"; do
         best_rms=1e300
         for r in $mls_sweep; do
           timed "$p-pcl-mls-r$r" $pcl mls "$in" "$work/$p-pcl-mls-r$r.ply" --radius-spacings "$r"
-          truth "$p-pcl-mls-r$r"
-          rr=$(rms_of "$work/$p-pcl-mls-r$r-truth.json")
-          printf '%s\t%s\n' "$r" "$rr" >> "$work/$shape-mls-sweep.tsv"
-          if worse "$rr" "$best_rms"; then break; fi
-          best_rms=$rr
+          swept "pcl-mls-r$r" "$r" "$work/$shape-mls-sweep.tsv" || break
         done
-        best=$(sort -t$'\t' -k2,2g "$work/$shape-mls-sweep.tsv" | head -1 | cut -f1)
+        best=$(best_of "$work/$shape-mls-sweep.tsv")
         for f in ply out time; do cp "$work/$p-pcl-mls-r$best.$f" "$work/$p-pcl-mls.$f"; done
         echo "$best" > "$work/$shape-mls-best.txt"
       else
