@@ -35,6 +35,10 @@ struct FaultState {
   bool env_loaded = false;
 };
 
+// Names of the ops, in Op order (SPECSTREAM_FAULT and SPECSTREAM_FAULT_COUNTS spell them so).
+constexpr const char* kOpNames[FaultState::kOps] = {"open",  "read",   "write",
+                                                    "fsync", "rename", "truncate"};
+
 FaultState& faults() {
   static FaultState s;
   return s;
@@ -57,10 +61,9 @@ void write_fault_counts() {
   if (!path || !*path) return;
   FaultState& s = faults();
   std::lock_guard lock(s.mutex);
-  static const char* names[] = {"open", "read", "write", "fsync", "rename", "truncate"};
   if (FILE* f = std::fopen(path, "w")) {
     for (int k = 0; k < FaultState::kOps; ++k)
-      std::fprintf(f, "%s %llu\n", names[k], static_cast<unsigned long long>(s.counts[k]));
+      std::fprintf(f, "%s %llu\n", kOpNames[k], static_cast<unsigned long long>(s.counts[k]));
     std::fclose(f);
   }
 }
@@ -81,9 +84,8 @@ void load_env_locked(FaultState& s) {
     }
   }
   if (parts.size() < 2) return;
-  static const char* names[] = {"open", "read", "write", "fsync", "rename", "truncate"};
   for (int k = 0; k < FaultState::kOps; ++k) {
-    if (parts[0] == names[k]) {
+    if (parts[0] == kOpNames[k]) {
       s.nth[k] = std::strtoull(parts[1].c_str(), nullptr, 10);
       s.err[k] = parts.size() > 2 ? parse_errno(parts[2]) : EIO;
       s.persistent[k] = parts.size() > 3 && parts[3] == "persistent";
