@@ -7,6 +7,7 @@
 #include <sys/mman.h>
 #include <unistd.h>
 
+#include <algorithm>
 #include <boost/interprocess/mapped_region.hpp>
 #include <filesystem>
 #include <list>
@@ -17,6 +18,8 @@
 #include "specstream/core/error.hpp"
 #include "specstream/core/file_io.hpp"
 #include "specstream/store/store.hpp"
+
+#include <algorithm>
 #include "store/format.hpp"
 
 namespace specstream::store {
@@ -258,28 +261,33 @@ void StoreReader::for_each_chunk(const std::function<void(const ChunkView&)>& fn
   }
 }
 
-VerifyReport StoreReader::verify() const {
+VerifyReport StoreReader::verify() const { return verify(0, impl_->manifest.chunks.size()); }
+
+VerifyReport StoreReader::verify(uint64_t first, uint64_t end) const {
   const Impl& m = *impl_;
   const size_t n = m.manifest.chunks.size();
-  std::vector<std::string> errors(n);
+  end = std::min<uint64_t>(end, n);
+  first = std::min(first, end);
+  std::vector<std::string> errors(end - first);
   // Chunks are independent; results are gathered by chunk id, so the report is deterministic.
-  tbb::parallel_for(size_t(0), n, [&](size_t i) {
+  tbb::parallel_for(size_t(first), size_t(end), [&](size_t i) {
     thread_local std::vector<uint8_t> raw;
     const ChunkInfo& c = m.manifest.chunks[i];
     try {
       format::check_and_decompress(m.base + c.offset, c, m.manifest.store_id, n, m.points_path,
                                    raw);
     } catch (const FormatError& e) {
-      errors[i] = e.what();
+      errors[i - first] = e.what();
     }
   });
   VerifyReport report;
-  report.chunks_checked = n;
-  report.points_checked = m.manifest.point_count;
-  for (size_t i = 0; i < n; ++i)
-    if (!errors[i].empty())
-      report.damaged.push_back(
-          ChunkDamage{m.points_path, i, m.manifest.chunks[i].offset, std::move(errors[i])});
+  report.chunks_checked = end - first;
+  for (size_t i = first; i < end; ++i) {
+    report.points_checked += m.manifest.chunks[i].point_count;
+    if (!errors[i - first].empty())
+      report.damaged.push_back(ChunkDamage{m.points_path, i, m.manifest.chunks[i].offset,
+                                           std::move(errors[i - first])});
+  }
   return report;
 }
 

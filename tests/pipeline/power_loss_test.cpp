@@ -255,6 +255,19 @@ TEST(PowerLoss, SeededPowerLossesOverAWholeJobNeverGiveASilentlyWrongOutput) {
     at.push_back(std::uniform_int_distribution<uint64_t>(lo, hi)(rng));
   }
   const std::vector<std::string> modes = {"drop", "tear", "unrename"};
+  // `drop` and `unrename` are fixed by the operation; `tear` also by its seed (which file is
+  // torn, and where). SPECSTREAM_POWER_LOSS_TEARS=R tears each crash point R times with R
+  // seeds (the long size: every operation, R = 14, over 10,000 losses).
+  int tears = 1;
+  if (const char* n = std::getenv("SPECSTREAM_POWER_LOSS_TEARS"); n && *n)
+    tears = std::max(1, std::atoi(n));
+  struct Loss {
+    size_t mode;
+    uint64_t seed_extra;
+  };
+  std::vector<Loss> per_point = {{0, 0}};
+  for (int r = 0; r < tears; ++r) per_point.push_back({1, uint64_t(r) * 1000003u});
+  per_point.push_back({2, 0});
   struct Tally {
     int crashed = 0, identical = 0, refused = 0, wrong = 0, not_reached = 0, started_over = 0;
     uint64_t journal_lines_lost = 0;  // against drop at the same operation
@@ -266,13 +279,14 @@ TEST(PowerLoss, SeededPowerLossesOverAWholeJobNeverGiveASilentlyWrongOutput) {
   std::vector<std::string> refusals, losing;
   for (uint64_t op : at) {
     size_t drop_lines = 0;
-    for (size_t m = 0; m < modes.size(); ++m) {
+    for (const Loss& loss : per_point) {
+      const size_t m = loss.mode;
       const std::string& mode = modes[m];
       Tally& t = tally[mode];
       fs::remove(out);
       fs::remove(out.string() + ".partial");
       fs::remove_all(job);
-      const std::string spec = std::to_string(op) + ":" + mode + ":" + std::to_string(op * 3 + m);
+      const std::string spec = std::to_string(op) + ":" + mode + ":" + std::to_string(op * 3 + m + loss.seed_extra);
       const int code = run_cli(args(out, job), {{"SPECSTREAM_POWER_LOSS", spec}}, log);
       const std::string crash_log = slurp(log);
       if (code == 0) {
@@ -338,7 +352,7 @@ TEST(PowerLoss, SeededPowerLossesOverAWholeJobNeverGiveASilentlyWrongOutput) {
   int all = 0, wrong = 0;
   for (const std::string& mode : modes) {
     const Tally& t = tally[mode];
-    std::printf("  %-8s %3d power losses: %3d resumed to byte-identical output (%d of them "
+    std::printf("  %-8s %4d power losses: %3d resumed to byte-identical output (%d of them "
                 "started the job over, %d redid a checkpointed file found missing), %d "
                 "refused with a clear message, %d silently wrong",
                 mode.c_str(), t.crashed, t.identical, t.started_over, t.found_missing, t.refused,
@@ -357,6 +371,6 @@ TEST(PowerLoss, SeededPowerLossesOverAWholeJobNeverGiveASilentlyWrongOutput) {
   std::printf("%d simulated power losses in %.1f s: %d passed, %d failed\n", all, seconds,
               all - wrong, wrong);
   EXPECT_EQ(wrong, 0);
-  EXPECT_EQ(all, crashes * int(modes.size()));
+  EXPECT_EQ(all, crashes * int(per_point.size()));
   if (!HasFailure()) fs::remove_all(dir);
 }

@@ -420,9 +420,14 @@ TEST(StoreWriter, RefusesNonStoresAndReplacesOnlyWhenAsked) {
 
 // SPECSTREAM_STORE_FLIPS=all makes EveryRandomBitFlipIsDetected flip every bit of both files
 // instead of 1,200 seeded ones (the reliability plan's R10); "all:N" does so on a store of N
-// points (the plan's long size: about 40,000 points make a 1 MiB store).
+// points (the plan's long size: about 36,000 points make a 1 MiB store). "all:N:local" checks
+// a flip inside a chunk's bytes by opening the store and reading and verifying that chunk
+// alone (every 1,000th such flip reads and verifies the whole store): a chunk's read and its
+// check use only its own bytes and its manifest entry, both unchanged for every other chunk,
+// and a whole-store read per flip costs the square of the store's size (a day at 1 MiB).
 struct FlipPlan {
   bool exhaustive = false;
+  bool chunk_local = false;
   size_t points = 3000;
 };
 FlipPlan flip_plan() {
@@ -430,8 +435,32 @@ FlipPlan flip_plan() {
   const char* e = std::getenv("SPECSTREAM_STORE_FLIPS");
   if (!e || std::string(e).rfind("all", 0) != 0) return plan;
   plan.exhaustive = true;
-  if (const char* colon = std::strchr(e, ':')) plan.points = std::strtoull(colon + 1, nullptr, 10);
+  if (const char* colon = std::strchr(e, ':')) {
+    plan.points = std::strtoull(colon + 1, nullptr, 10);
+    plan.chunk_local = std::strstr(colon, ":local") != nullptr;
+  }
   return plan;
+}
+
+// Opens the store and reads, then verifies, chunk `c` alone; "" if both succeeded.
+std::string read_one_chunk(const std::string& dir, uint64_t c) {
+  try {
+    StoreReader r(dir, ReaderOptions{1 << 20});
+    r.chunk(c);
+    return "";
+  } catch (const Error& e) {
+    return e.what();
+  }
+}
+std::string verify_one_chunk(const std::string& dir, uint64_t c) {
+  try {
+    StoreReader r(dir);
+    const VerifyReport rep = r.verify(c, c + 1);
+    if (rep.ok()) return "";
+    return rep.damaged.front().message;
+  } catch (const Error& e) {
+    return e.what();
+  }
 }
 
 class StoreIntegrity : public ::testing::Test {
@@ -456,7 +485,20 @@ TEST_F(StoreIntegrity, EveryRandomBitFlipIsDetected) {
   ASSERT_EQ(read_everything(dir_), "");
   std::mt19937_64 rng(2024);
   const FlipPlan plan = flip_plan();
-  uint64_t tried = 0, by_read = 0, by_verify = 0;
+  uint64_t tried = 0, by_read = 0, by_verify = 0, chunk_local = 0;
+  // Which chunk each byte of points.bin belongs to (-1: the header, or between chunks).
+  std::vector<int64_t> chunk_at(points_.size(), -1);
+  {
+    StoreReader clean(dir_);
+    for (uint64_t c = 0; c < clean.chunk_count(); ++c) {
+      const ChunkInfo& ci = clean.chunk_info(c);
+      ASSERT_LE(ci.offset + ci.compressed_size, points_.size());
+      for (uint64_t b = ci.offset; b < ci.offset + ci.compressed_size; ++b) {
+        ASSERT_EQ(chunk_at[b], -1) << "chunks " << chunk_at[b] << " and " << c << " overlap";
+        chunk_at[b] = int64_t(c);
+      }
+    }
+  }
   for (int file = 0; file < 2; ++file) {
     const std::string name = file == 0 ? "points.bin" : "manifest.bin";
     const std::vector<uint8_t>& orig = file == 0 ? points_ : manifest_;
@@ -464,17 +506,18 @@ TEST_F(StoreIntegrity, EveryRandomBitFlipIsDetected) {
     const std::string path = dir_ + "/" + name;
     // One byte written in place and put back: a whole-file copy per flip would cost more
     // than the reads being tested on the long size.
-    const auto put = [&](size_t at, uint8_t v) {
-      const int fd = ::open(path.c_str(), O_WRONLY | O_CLOEXEC);
-      ASSERT_GE(fd, 0) << path;
-      ASSERT_EQ(::pwrite(fd, &v, 1, off_t(at)), 1);
-      ::close(fd);
-    };
+    const int fd = ::open(path.c_str(), O_WRONLY | O_CLOEXEC);
+    ASSERT_GE(fd, 0) << path;
+    const auto put = [&](size_t at, uint8_t v) { ASSERT_EQ(::pwrite(fd, &v, 1, off_t(at)), 1); };
     for (uint64_t t = 0; t < flips; ++t) {
       const size_t at = plan.exhaustive ? size_t(t / 8) : size_t(rng() % orig.size());
       put(at, uint8_t(orig[at] ^ uint8_t(1u << (plan.exhaustive ? t % 8 : rng() % 8))));
       ++tried;
-      const std::string e1 = read_everything(dir_), e2 = verify_everything(dir_);
+      const int64_t c = file == 0 ? chunk_at[at] : -1;
+      const bool local = plan.chunk_local && c >= 0 && t % 1000 != 0;
+      chunk_local += local;
+      const std::string e1 = local ? read_one_chunk(dir_, uint64_t(c)) : read_everything(dir_);
+      const std::string e2 = local ? verify_one_chunk(dir_, uint64_t(c)) : verify_everything(dir_);
       if (!e1.empty()) ++by_read;
       if (!e2.empty()) ++by_verify;
       ASSERT_FALSE(e1.empty()) << name << " byte " << at << " flip not detected by reads";
@@ -486,12 +529,13 @@ TEST_F(StoreIntegrity, EveryRandomBitFlipIsDetected) {
       }
       put(at, orig[at]);
     }
+    ::close(fd);
   }
   std::printf("[ metric ] bit flips (%s, points.bin %zu B, manifest.bin %zu B): %llu tried, "
-              "%llu detected by reads, %llu by verify\n",
+              "%llu detected by reads, %llu by verify (%llu checked on their chunk alone)\n",
               plan.exhaustive ? "every bit" : "seeded", points_.size(), manifest_.size(),
               (unsigned long long)tried, (unsigned long long)by_read,
-              (unsigned long long)by_verify);
+              (unsigned long long)by_verify, (unsigned long long)chunk_local);
   EXPECT_EQ(by_read, tried);
   EXPECT_EQ(by_verify, tried);
 }

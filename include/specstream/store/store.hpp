@@ -206,6 +206,9 @@ class StoreReader {
   void for_each_chunk(const std::function<void(const ChunkView&)>& fn) const;
   // Checks and decodes every chunk; reports all damaged ones instead of stopping at the first.
   VerifyReport verify() const;
+  // The same for chunks [first, end) only (clamped to the store), e.g. the chunks a change
+  // can have touched; chunks_checked and points_checked count just those.
+  VerifyReport verify(uint64_t first, uint64_t end) const;
 
   CacheStats cache_stats() const;
   void clear_cache() const;
