@@ -2,6 +2,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <limits>
 
 namespace specstream::blend {
 namespace {
@@ -37,8 +38,9 @@ struct Contribution {
 inline Contribution evaluate(const PatchSurface& s, const Eigen::Vector3d& q) {
   const Eigen::Vector3d uvh = s.frame.to_local(q);
   Contribution c;
-  c.weight = s.extended.contains(uvh.x(), uvh.y()) ? std::max(0.0, s.weight.sample(uvh.x(), uvh.y()))
-                                                    : 0.0;
+  c.weight = s.extended.contains(uvh.x(), uvh.y())
+                 ? std::max(0.0, s.weight.sample(uvh.x(), uvh.y()))
+                 : 0.0;
   if (c.weight <= 0) return c;
   double dhdu = 0, dhdv = 0;
   const double h = s.height.sample(uvh.x(), uvh.y(), &dhdu, &dhdv);
@@ -58,28 +60,39 @@ struct PositionContribution {
 inline PositionContribution evaluate_position(const PatchSurface& s, const Eigen::Vector3d& q) {
   const Eigen::Vector3d uvh = s.frame.to_local(q);
   PositionContribution c;
-  c.weight = s.extended.contains(uvh.x(), uvh.y()) ? std::max(0.0, s.weight.sample(uvh.x(), uvh.y()))
-                                                    : 0.0;
-  if (c.weight > 0) c.position = s.frame.to_world(uvh.x(), uvh.y(), s.height.sample(uvh.x(), uvh.y()));
+  c.weight = s.extended.contains(uvh.x(), uvh.y())
+                 ? std::max(0.0, s.weight.sample(uvh.x(), uvh.y()))
+                 : 0.0;
+  if (c.weight > 0)
+    c.position = s.frame.to_world(uvh.x(), uvh.y(), s.height.sample(uvh.x(), uvh.y()));
   return c;
 }
 
-// Blended position at home parameters (u, v) (no normal), for the tangent-plane refit.
-Eigen::Vector3d blended_position_at(const PatchSurface& home,
-                                    std::span<const PatchSurface* const> others, double u,
-                                    double v) {
-  const double h = home.height.sample(u, v);
-  const Eigen::Vector3d q_home = home.frame.to_world(u, v, h);
-  double w_home = std::max(1e-6, home.weight.sample(u, v));
-  Eigen::Vector3d sum = w_home * q_home;
-  double wsum = w_home;
-  for (const PatchSurface* o : others) {
-    PositionContribution c = evaluate_position(*o, q_home);
-    if (c.weight <= 0) continue;
-    sum += c.weight * c.position;
-    wsum += c.weight;
+// Blended positions at the four home parameters (u +- d, v) and (u, v +- d) (no normals): the
+// tangent-plane refit's stencil. Each sample blends exactly as a lone evaluation would (same
+// operations, same order), but the other patches are visited once for all four: a patch's
+// frame and grids are read once, and patches that hold none of the four are passed over.
+void blended_stencil(const PatchSurface& home, std::span<const PatchSurface* const> others,
+                     double u, double v, double d, Eigen::Vector3d out[4]) {
+  const double su[4] = {u + d, u - d, u, u};
+  const double sv[4] = {v, v, v + d, v - d};
+  Eigen::Vector3d q[4], sum[4];
+  double wsum[4];
+  for (int s = 0; s < 4; ++s) {
+    const double h = home.height.sample(su[s], sv[s]);
+    q[s] = home.frame.to_world(su[s], sv[s], h);
+    const double w_home = std::max(1e-6, home.weight.sample(su[s], sv[s]));
+    sum[s] = w_home * q[s];
+    wsum[s] = w_home;
   }
-  return sum / wsum;
+  for (const PatchSurface* o : others)
+    for (int s = 0; s < 4; ++s) {
+      PositionContribution c = evaluate_position(*o, q[s]);
+      if (c.weight <= 0) continue;
+      sum[s] += c.weight * c.position;
+      wsum[s] += c.weight;
+    }
+  for (int s = 0; s < 4; ++s) out[s] = sum[s] / wsum[s];
 }
 
 }  // namespace
@@ -114,7 +127,8 @@ void BlendWeightBuilder::build(std::span<const Eigen::Vector2d> interior_uv,
   // border and has decayed to ~2% at the rim, where the taper takes it to exactly zero.
   make_kernel(0.5 * wu / weight.du, kernel_u_);
   make_kernel(0.5 * wv / weight.dv, kernel_v_);
-  const int ku = static_cast<int>(kernel_u_.size() / 2), kv = static_cast<int>(kernel_v_.size() / 2);
+  const int ku = static_cast<int>(kernel_u_.size() / 2),
+            kv = static_cast<int>(kernel_v_.size() / 2);
   // Each output sums its taps in ascending order, as a plain per-cell loop would, but the loops
   // run tap by tap over whole rows (no bounds test inside, so they vectorise across cells).
   tmp_.resize(mask_.size());
@@ -140,7 +154,8 @@ void BlendWeightBuilder::build(std::span<const Eigen::Vector2d> interior_uv,
     const double dv_rim = std::min(weight.node_v(j) - extended.v0, extended.v1 - weight.node_v(j));
     const double taper_v = smoothstep(dv_rim / (0.5 * wv));
     for (int i = 0; i < nu; ++i) {
-      const double du_rim = std::min(weight.node_u(i) - extended.u0, extended.u1 - weight.node_u(i));
+      const double du_rim =
+          std::min(weight.node_u(i) - extended.u0, extended.u1 - weight.node_u(i));
       const double taper = smoothstep(du_rim / (0.5 * wu)) * taper_v;
       weight.at(i, j) = static_cast<float>(acc_[i] * taper);
     }
@@ -190,7 +205,13 @@ BlendedPoint blend_point(const Eigen::Vector3d& x, const PatchSurface& home,
   // Conservative check: a blended point far from the home surface, or normals that disagree
   // among the patches carrying real weight, mean the blend bent the surface there.
   bool refit = (out.position - q_home).norm() > params.refit_distance * home.spacing;
-  const double cos_limit = std::cos(params.refit_angle_degrees * M_PI / 180.0);
+  // (The cosine is the same for every point of a run: computed once per angle.)
+  thread_local double last_angle = std::numeric_limits<double>::quiet_NaN(), last_cos = 1;
+  if (!(params.refit_angle_degrees == last_angle)) {
+    last_angle = params.refit_angle_degrees;
+    last_cos = std::cos(params.refit_angle_degrees * M_PI / 180.0);
+  }
+  const double cos_limit = last_cos;
   for (int k = 0; k < count && !refit; ++k)
     if (weights[k] > 0.05 * wsum && normals[k].dot(out.normal) < cos_limit) refit = true;
   if (refit && count > 1) {
@@ -198,11 +219,9 @@ BlendedPoint blend_point(const Eigen::Vector3d& x, const PatchSurface& home,
     // (u, v): with a symmetric stencil the plane's normal is the cross product of the two
     // central differences.
     const double d = std::max(home.spacing, 1e-12);
-    const Eigen::Vector3d pu1 = blended_position_at(home, others, u + d, v);
-    const Eigen::Vector3d pu0 = blended_position_at(home, others, u - d, v);
-    const Eigen::Vector3d pv1 = blended_position_at(home, others, u, v + d);
-    const Eigen::Vector3d pv0 = blended_position_at(home, others, u, v - d);
-    Eigen::Vector3d n = (pu1 - pu0).cross(pv1 - pv0);
+    Eigen::Vector3d p[4];  // at (u + d, v), (u - d, v), (u, v + d), (u, v - d)
+    blended_stencil(home, others, u, v, d, p);
+    Eigen::Vector3d n = (p[0] - p[1]).cross(p[2] - p[3]);
     if (n.squaredNorm() > 0) {
       n.normalize();
       if (n.dot(out.normal) < 0) n = -n;

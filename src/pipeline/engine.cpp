@@ -41,11 +41,11 @@ using detail::seconds_since;
 
 namespace {
 
-constexpr uint32_t kTagImport = 0x54504d49;   // "IMPT"
-constexpr uint32_t kTagLayout = 0x5459414c;   // "LAYT"
-constexpr uint32_t kTagSummary = 0x4d555350;  // "PSUM"
-constexpr uint32_t kTagRecords = 0x53434552;  // "RECS"
-constexpr uint32_t kTagFilter = 0x544c4946;   // "FILT"
+constexpr uint32_t kTagImport = 0x54504d49;      // "IMPT"
+constexpr uint32_t kTagLayout = 0x5459414c;      // "LAYT"
+constexpr uint32_t kTagSummary = 0x4d555350;     // "PSUM"
+constexpr uint32_t kTagRecords = 0x53434552;     // "RECS"
+constexpr uint32_t kTagFilter = 0x544c4946;      // "FILT"
 constexpr uint32_t kTagLayoutDone = 0x44594c4c;  // "LLYD"
 const std::vector<std::string> kPhases = {"import", "bsp", "layout", "records", "filter"};
 
@@ -183,8 +183,7 @@ std::vector<BorderLeaf> border_leaves(std::span<const uint32_t> leaf_ids,
     for (const CellPlane& pl : planes) {
       const int a = pl.axis;
       // Slack for the rounding of positions between the stores (docs/store-format.md 3.3).
-      const double slack =
-          1e-6 * (std::fabs(pl.split) + (block_box.hi[a] - block_box.lo[a]));
+      const double slack = 1e-6 * (std::fabs(pl.split) + (block_box.hi[a] - block_box.lo[a]));
       const double d = pl.below ? pl.split - leaf.box.hi[a] : leaf.box.lo[a] - pl.split;
       if (d <= kBorderReach * m + slack) {
         BorderLeaf bl;
@@ -441,7 +440,8 @@ bsp::BlockTree phase_bsp(Ctx& c, const std::string& input_store, LayoutReport& r
     ro.cache_bytes = std::min<uint64_t>(c.plan.chunk_cache, 64ull << 20);
     store::StoreReader input(input_store, ro);
     if (!(input.attributes() & kAttrNormal))
-      throw Error(input_store + ": the points have no normals; spectral processing needs a "
+      throw Error(input_store +
+                  ": the points have no normals; spectral processing needs a "
                   "normal per point (`specstream import --estimate-normals` makes them)");
     if (input.count() == 0) throw Error(input_store + ": the store holds no points");
     bsp::BlockParams bp;
@@ -561,8 +561,9 @@ LayoutState load_summaries(const std::string& dir, uint32_t blocks) {
     if (n == 0) throw FormatError(path + ": holds no blocks");
     b += n;
   }
-  if (b != blocks) throw FormatError(dir + "/layout: summaries cover " + std::to_string(b) +
-                                     " blocks, not " + std::to_string(blocks));
+  if (b != blocks)
+    throw FormatError(dir + "/layout: summaries cover " + std::to_string(b) + " blocks, not " +
+                      std::to_string(blocks));
   s.block_first_patch.push_back(static_cast<uint32_t>(s.patches.size()));
   return s;
 }
@@ -600,8 +601,8 @@ LayoutState phase_layout(Ctx& c, const bsp::BlockTree& tree, LayoutReport& repor
 
   store::ReaderOptions ro;
   const uint32_t flight = blocks_in_flight(c.params);
-  ro.cache_bytes = std::min<uint64_t>(c.plan.chunk_cache,
-                                      uint64_t(flight + 1) * 65536 * sizeof(Point) + 4096);
+  ro.cache_bytes =
+      std::min<uint64_t>(c.plan.chunk_cache, uint64_t(flight + 1) * 65536 * sizeof(Point) + 4096);
   store::StoreReader bsp_points(bsp_store, ro);
   bsp::check_tree_matches_store(tree, bsp_points, job_file(c.dir, "blocks.bin"));
   store::WriterOptions wo;
@@ -861,8 +862,7 @@ void phase_records(Ctx& c, const LayoutState& st, LayoutReport& report, PhaseRep
         rs.spans.clear();
         rs.span_first.clear();
         for (uint32_t nb : s.neighbours)
-          range_spans(pts, patches[nb].begin, patches[nb].count, rs.held, rs.spans,
-                      rs.span_first);
+          range_spans(pts, patches[nb].begin, patches[nb].count, rs.held, rs.spans, rs.span_first);
         PreparedPatch prep;
         std::vector<uint32_t>& picked = rs.picked;
         layout::PatchRecord& r = m->record;
@@ -925,8 +925,10 @@ FilterReport phase_filter(Ctx& c, const std::string& output, const spectral::Fil
   struct Surface {
     blend::PatchSurface surface;
     std::vector<uint64_t> overlap_ids;
+    std::vector<uint32_t> asked_by;  // the patches that need it: itself and its neighbours
   };
-  detail::LruCache<Surface> surfaces(c.plan.surface_cache);
+  detail::NextUseCache<Surface> surfaces(c.plan.surface_cache);
+  auto asked_by = [](const Surface& s) -> const std::vector<uint32_t>& { return s.asked_by; };
   // From a record already read (the patch's own, which it needs anyway for its ranges and
   // neighbours: one read and one decompression per patch instead of two).
   // Stage times (thread nanoseconds) and per-patch figures for the report. A surface's
@@ -934,7 +936,8 @@ FilterReport phase_filter(Ctx& c, const std::string& output, const spectral::Fil
   // patch id is deterministic whatever the cache did.
   std::atomic<uint64_t> ns_read{0}, ns_dft{0}, ns_filter{0}, ns_blend{0}, ns_write{0};
   auto ns_since = [](Clock::time_point t0) {
-    return uint64_t(std::chrono::duration_cast<std::chrono::nanoseconds>(Clock::now() - t0).count());
+    return uint64_t(
+        std::chrono::duration_cast<std::chrono::nanoseconds>(Clock::now() - t0).count());
   };
   std::vector<float> parseval(count, -1.0f);
   std::vector<uint32_t> grid_nodes(count, 0);
@@ -950,7 +953,11 @@ FilterReport phase_filter(Ctx& c, const std::string& output, const spectral::Fil
     ns_filter += ns_since(t0);
     parseval[r.id] = float(change);
     grid_nodes[r.id] = uint32_t(r.grid.size());
-    s->overlap_ids = std::move(r.overlap_ids);  // (the caller needs no more than ranges and neighbours)
+    s->overlap_ids =
+        std::move(r.overlap_ids);  // (the caller needs no more than ranges and neighbours)
+    s->asked_by.reserve(r.neighbours.size() + 1);
+    s->asked_by = r.neighbours;
+    s->asked_by.insert(std::lower_bound(s->asked_by.begin(), s->asked_by.end(), r.id), r.id);
     return std::shared_ptr<const Surface>(std::move(s));
   };
   auto make_surface = [&](uint32_t id) {
@@ -962,7 +969,7 @@ FilterReport phase_filter(Ctx& c, const std::string& output, const spectral::Fil
   };
   auto surface_bytes = [](const Surface& s) {
     return sizeof(Surface) + 4 * (s.surface.height.h.capacity() + s.surface.weight.h.capacity()) +
-           8 * s.overlap_ids.capacity();
+           8 * s.overlap_ids.capacity() + 4 * s.asked_by.capacity();
   };
 
   io::WriteOptions wo;
@@ -1033,11 +1040,13 @@ FilterReport phase_filter(Ctx& c, const std::string& output, const spectral::Fil
         records.read(id, r);  // the interior range and the neighbour list, and the surface
         ns_read += ns_since(t0);
         out->sda_rms = r.sda_rms;
-        auto home = surfaces.get(id, [&] { return surface_from(r); }, surface_bytes);
+        auto home = surfaces.get(
+            id, id, [&] { return surface_from(r); }, asked_by, surface_bytes);
         std::vector<std::shared_ptr<const Surface>> nbs;
         nbs.reserve(r.neighbours.size());
         for (uint32_t nb : r.neighbours)
-          nbs.push_back(surfaces.get(nb, [&] { return make_surface(nb); }, surface_bytes));
+          nbs.push_back(surfaces.get(
+              nb, id, [&] { return make_surface(nb); }, asked_by, surface_bytes));
         t0 = Clock::now();
         for (const auto& range : r.interior_ranges)
           read_range(pts, range.begin, range.count, out->points);
@@ -1187,8 +1196,8 @@ MemoryPlan plan_memory(uint64_t budget, int threads) {
   // 4,000-point patches with a dozen neighbours); keep the pipeline full but inside a quarter
   // of the budget.
   const uint64_t per_patch = 4ull << 20;
-  m.in_flight = static_cast<uint32_t>(std::clamp<uint64_t>(budget / 4 / per_patch, 2,
-                                                           uint64_t(4 * std::max(1, threads))));
+  m.in_flight = static_cast<uint32_t>(
+      std::clamp<uint64_t>(budget / 4 / per_patch, 2, uint64_t(4 * std::max(1, threads))));
   return m;
 }
 
@@ -1329,8 +1338,8 @@ RunReport run_job(const JobSpec& spec) {
 
   // Disk needed for what is left, against what is free.
   {
-    const uint64_t n = expected_points(journal.phase_done("import") || !file_input ? input_store
-                                                                                   : spec.input);
+    const uint64_t n =
+        expected_points(journal.phase_done("import") || !file_input ? input_store : spec.input);
     rep.disk_needed = disk_estimate(n, journal, file_input, want_output);
     rep.disk_free = free_bytes(c.dir);
     if (rep.disk_needed > rep.disk_free)
@@ -1458,7 +1467,8 @@ FilterReport filter_job(const std::string& job_dir, const std::string& output,
   const auto t_start = Clock::now();
   detail::PeakSampler sampler;
   if (!is_job(job_dir))
-    throw Error("'" + job_dir + "' is not a laid-out job directory (run `specstream layout` first)");
+    throw Error("'" + job_dir +
+                "' is not a laid-out job directory (run `specstream layout` first)");
   Ctx c;
   c.dir = job_dir;
   c.params = params;

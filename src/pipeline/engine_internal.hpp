@@ -10,9 +10,12 @@
 #include <atomic>
 #include <chrono>
 #include <condition_variable>
+#include <future>
+#include <limits>
 #include <list>
 #include <memory>
 #include <mutex>
+#include <set>
 #include <span>
 #include <thread>
 #include <unordered_map>
@@ -178,7 +181,127 @@ class LruCache {
   uint64_t made_ = 0;
 };
 
-inline int worker_threads() { return tbb::this_task_arena::max_concurrency(); }
+// A bounded cache of shared values keyed by patch id that evicts by next use (Belady's rule)
+// rather than by last use. Patches ask for values in ascending id order, a few in flight at
+// once, and each value arrives with the ascending ids of the patches that will ask for it
+// (itself and its neighbours), so the cache knows when each value is wanted next: when it is
+// over capacity it drops the value wanted latest, and first of all one nobody wants again. In
+// BSP order a patch's neighbours across a high split come much later than it; LRU drops those
+// surfaces just before they are wanted, this keeps them. A value one thread is making is waited
+// for by another instead of made twice. What is cached changes what is computed, never a result.
+template <class Value>
+class NextUseCache {
+ public:
+  using Ptr = std::shared_ptr<const Value>;
+  explicit NextUseCache(uint64_t capacity) : capacity_(capacity) {}
+
+  // `now`: the id of the patch asking. make() -> Ptr; uses_of(value) -> the ascending ids of the
+  // patches that ask for it; size_of(value) -> its bytes.
+  template <class Make, class Uses, class Size>
+  Ptr get(uint32_t key, uint32_t now, Make&& make, Uses&& uses_of, Size&& size_of) {
+    std::unique_lock lock(mutex_);
+    auto it = map_.find(key);
+    if (it != map_.end()) {
+      Entry& e = it->second;
+      if (!e.value) {  // being made by another thread
+        std::shared_future<Ptr> f = e.pending;
+        lock.unlock();
+        return f.get();
+      }
+      ++hits_;
+      reschedule(key, e, now);
+      return e.value;
+    }
+    std::promise<Ptr> promise;
+    {
+      Entry& e = map_[key];
+      e.pending = promise.get_future().share();
+    }
+    lock.unlock();
+    Ptr v;
+    try {
+      v = make();
+    } catch (...) {
+      lock.lock();
+      map_.erase(key);
+      promise.set_exception(std::current_exception());
+      throw;
+    }
+    const uint64_t bytes = size_of(*v);
+    const auto& uses = uses_of(*v);
+    lock.lock();
+    ++made_;
+    Entry& e = map_[key];
+    e.value = v;
+    e.pending = {};
+    e.bytes = bytes;
+    e.uses.assign(uses.begin(), uses.end());
+    e.next = next_use(e.uses, now);
+    by_next_.insert({e.next, key});
+    bytes_ += bytes;
+    promise.set_value(v);
+    evict(now);
+    return v;
+  }
+  uint64_t made() const {
+    std::lock_guard lock(mutex_);
+    return made_;
+  }
+  uint64_t hits() const {
+    std::lock_guard lock(mutex_);
+    return hits_;
+  }
+
+ private:
+  static constexpr uint32_t kNever = std::numeric_limits<uint32_t>::max();
+  struct Entry {
+    Ptr value;  // null while being made
+    std::shared_future<Ptr> pending;
+    uint64_t bytes = 0;
+    uint32_t next = kNever;  // the next patch after `now` that asks for it
+    std::vector<uint32_t> uses;
+  };
+  static uint32_t next_use(const std::vector<uint32_t>& uses, uint32_t now) {
+    auto u = std::upper_bound(uses.begin(), uses.end(), now);
+    return u == uses.end() ? kNever : *u;
+  }
+  void reschedule(uint32_t key, Entry& e, uint32_t now) {
+    const uint32_t next = next_use(e.uses, now);
+    if (next == e.next) return;
+    by_next_.erase({e.next, key});
+    e.next = next;
+    by_next_.insert({next, key});
+  }
+  void evict(uint32_t now) {
+    // A value whose predicted asker has long gone by without asking (a neighbour list that
+    // is not symmetric): schedule it by its next use after now. (A few ids of slack: the
+    // patches in flight ask out of order.)
+    constexpr uint32_t kSlack = 64;
+    while (!by_next_.empty() && by_next_.begin()->first + kSlack < now) {
+      const uint32_t key = by_next_.begin()->second;
+      reschedule(key, map_.at(key), now);
+    }
+    while (bytes_ > capacity_ && by_next_.size() > 1) {
+      const auto last = std::prev(by_next_.end());
+      const uint32_t victim = last->second;
+      by_next_.erase(last);
+      auto vit = map_.find(victim);
+      bytes_ -= vit->second.bytes;
+      map_.erase(vit);
+    }
+  }
+  uint64_t capacity_;
+  mutable std::mutex mutex_;
+  std::unordered_map<uint32_t, Entry> map_;
+  std::set<std::pair<uint32_t, uint32_t>> by_next_;  // (next use, key) of the values made
+  uint64_t bytes_ = 0;
+  uint64_t made_ = 0;
+  uint64_t hits_ = 0;
+};
+
+inline int worker_threads() {
+  return tbb::this_task_arena::max_concurrency();
+}
 
 // Runs make(id) for ids first..count-1 in a flow graph (at most `in_flight` at once) and hands
 // the results to consume(result) serially in id order. An exception in either cancels the

@@ -3,9 +3,9 @@
 // mutex guards only the cache map, decoding runs outside it so threads decode in parallel.
 #include <tbb/parallel_for.h>
 
-#include <boost/interprocess/file_mapping.hpp>
 #include <sys/mman.h>
 #include <unistd.h>
+#include <boost/interprocess/file_mapping.hpp>
 
 #include <algorithm>
 #include <boost/interprocess/mapped_region.hpp>
@@ -150,12 +150,13 @@ StoreReader::StoreReader(const std::string& dir, const ReaderOptions& options)
       }
     throw FormatError::at_offset(m.points_path, size,
                                  "truncated store points file: " + std::to_string(size) +
-                                     " bytes, the manifest expects " + std::to_string(want) + which);
+                                     " bytes, the manifest expects " + std::to_string(want) +
+                                     which);
   }
   if (size > want)
-    throw FormatError::at_offset(m.points_path, want,
-                                 "store points file has " + std::to_string(size - want) +
-                                     " unexpected trailing bytes");
+    throw FormatError::at_offset(
+        m.points_path, want,
+        "store points file has " + std::to_string(size - want) + " unexpected trailing bytes");
   {
     uint8_t header[format::kPointsHeaderBytes];
     const int fd = fileio::open_for_read(m.points_path);
@@ -180,19 +181,39 @@ StoreReader::StoreReader(const std::string& dir, const ReaderOptions& options)
 
 StoreReader::~StoreReader() = default;
 
-const std::string& StoreReader::dir() const { return impl_->dir; }
-uint64_t StoreReader::count() const { return impl_->manifest.point_count; }
-uint32_t StoreReader::attributes() const { return impl_->manifest.attributes; }
-const Box3& StoreReader::bounds() const { return impl_->manifest.bounds; }
-uint64_t StoreReader::store_id() const { return impl_->manifest.store_id; }
-uint32_t StoreReader::chunk_points() const { return impl_->manifest.chunk_points; }
+const std::string& StoreReader::dir() const {
+  return impl_->dir;
+}
+uint64_t StoreReader::count() const {
+  return impl_->manifest.point_count;
+}
+uint32_t StoreReader::attributes() const {
+  return impl_->manifest.attributes;
+}
+const Box3& StoreReader::bounds() const {
+  return impl_->manifest.bounds;
+}
+uint64_t StoreReader::store_id() const {
+  return impl_->manifest.store_id;
+}
+uint32_t StoreReader::chunk_points() const {
+  return impl_->manifest.chunk_points;
+}
 bool StoreReader::shuffled() const {
   return (impl_->manifest.flags & format::kFlagShuffle) != 0;
 }
-uint64_t StoreReader::chunk_count() const { return impl_->manifest.chunks.size(); }
-const ChunkInfo& StoreReader::chunk_info(uint64_t i) const { return impl_->info(i); }
-uint64_t StoreReader::raw_bytes() const { return impl_->manifest.raw_total; }
-uint64_t StoreReader::compressed_bytes() const { return impl_->compressed_total; }
+uint64_t StoreReader::chunk_count() const {
+  return impl_->manifest.chunks.size();
+}
+const ChunkInfo& StoreReader::chunk_info(uint64_t i) const {
+  return impl_->info(i);
+}
+uint64_t StoreReader::raw_bytes() const {
+  return impl_->manifest.raw_total;
+}
+uint64_t StoreReader::compressed_bytes() const {
+  return impl_->compressed_total;
+}
 
 std::shared_ptr<const DecodedChunk> StoreReader::chunk(uint64_t i) const {
   Impl& m = *impl_;
@@ -213,15 +234,14 @@ std::shared_ptr<const DecodedChunk> StoreReader::chunk(uint64_t i) const {
   thread_local std::vector<uint8_t> raw;
   m.decode(i, raw, decoded->points.data());  // (every persisted field of every point is written)
   std::shared_ptr<const DecodedChunk> result(
-      decoded.release(), [pool = m.pool](const DecodedChunk* d) {
-        pool->give_back(const_cast<DecodedChunk*>(d));
-      });
+      decoded.release(),
+      [pool = m.pool](const DecodedChunk* d) { pool->give_back(const_cast<DecodedChunk*>(d)); });
 
   const uint64_t bytes = result->bytes();
   std::lock_guard lock(m.mutex);
   auto it = m.cache.find(i);
   if (it != m.cache.end()) return it->second.first;  // another thread decoded it meanwhile
-  if (bytes > m.cache_limit) return result;           // would never fit: hand out uncached
+  if (bytes > m.cache_limit) return result;          // would never fit: hand out uncached
   while (m.stats.bytes + bytes > m.cache_limit && !m.lru.empty()) {
     const uint64_t victim = m.lru.back();
     m.lru.pop_back();
@@ -255,13 +275,16 @@ void StoreReader::for_each_chunk(const std::function<void(const ChunkView&)>& fn
     // read again from the file if anyone touches them later).
     const uintptr_t page = static_cast<uintptr_t>(::sysconf(_SC_PAGESIZE));
     const uintptr_t lo = reinterpret_cast<uintptr_t>(impl_->base + c.offset) & ~(page - 1);
-    const uintptr_t hi = reinterpret_cast<uintptr_t>(impl_->base + c.offset + c.compressed_size) & ~(page - 1);
+    const uintptr_t hi =
+        reinterpret_cast<uintptr_t>(impl_->base + c.offset + c.compressed_size) & ~(page - 1);
     if (hi > lo) ::madvise(reinterpret_cast<void*>(lo), hi - lo, MADV_DONTNEED);
     fn(ChunkView{c.id, c.first_point, points.data(), points.size()});
   }
 }
 
-VerifyReport StoreReader::verify() const { return verify(0, impl_->manifest.chunks.size()); }
+VerifyReport StoreReader::verify() const {
+  return verify(0, impl_->manifest.chunks.size());
+}
 
 VerifyReport StoreReader::verify(uint64_t first, uint64_t end) const {
   const Impl& m = *impl_;
@@ -285,8 +308,8 @@ VerifyReport StoreReader::verify(uint64_t first, uint64_t end) const {
   for (size_t i = first; i < end; ++i) {
     report.points_checked += m.manifest.chunks[i].point_count;
     if (!errors[i - first].empty())
-      report.damaged.push_back(ChunkDamage{m.points_path, i, m.manifest.chunks[i].offset,
-                                           std::move(errors[i - first])});
+      report.damaged.push_back(
+          ChunkDamage{m.points_path, i, m.manifest.chunks[i].offset, std::move(errors[i - first])});
   }
   return report;
 }
