@@ -108,8 +108,8 @@ TEST(PowerLossModel, TearCutsTheLastWriteAtASectorBoundary) {
     EXPECT_TRUE(n == 1000 || n == 4000 || (n % 512 == 0 && n > 1000 && n < 4000))
         << n << " " << what;
     EXPECT_EQ(got, (x + y).substr(0, n));
-    EXPECT_NE(what.find("tore '" + (d / "f.partial").string() + "' at byte " +
-                        std::to_string(n) + " of its last write [1000, 4000)"),
+    EXPECT_NE(what.find("tore '" + (d / "f.partial").string() + "' at byte " + std::to_string(n) +
+                        " of its last write [1000, 4000)"),
               std::string::npos)
         << what;
     ++cuts[n];
@@ -204,9 +204,8 @@ TEST(PowerLoss, SeededPowerLossesOverAWholeJobNeverGiveASilentlyWrongOutput) {
   if (const char* n = std::getenv("SPECSTREAM_POWER_LOSS_CRASHES"); n && *n) crashes = std::atoi(n);
   const fs::path dir = scratch("job");
   const fs::path input = dir / "in.ply", log = dir / "log.txt";
-  ASSERT_EQ(run_cli({"-q", "generate", "--shape", "bumpy-torus", "--points",
-                     std::to_string(points), "--noise", "0.001", "--seed", "7", "--out",
-                     input.string()},
+  ASSERT_EQ(run_cli({"-q", "generate", "--shape", "bumpy-torus", "--points", std::to_string(points),
+                     "--noise", "0.001", "--seed", "7", "--out", input.string()},
                     {}, log),
             0)
       << slurp(log);
@@ -214,10 +213,10 @@ TEST(PowerLoss, SeededPowerLossesOverAWholeJobNeverGiveASilentlyWrongOutput) {
   // names the same moment in every mode. 16 MiB: the BSP is built out of core, through its
   // journaled partition files.
   auto args = [&](const fs::path& out, const fs::path& job, bool quiet = true) {
-    std::vector<std::string> a = {"--threads",    "1",    "run",     input.string(),
-                                  out.string(),   "--job", job.string(), "--unit-points",
-                                  "8192",         "--block-points", "4096", "--memory",
-                                  "16MiB"};
+    std::vector<std::string> a = {
+        "--threads", "1",          "run",           input.string(), out.string(),
+        "--job",     job.string(), "--unit-points", "8192",         "--block-points",
+        "4096",      "--memory",   "16MiB"};
     if (quiet) a.insert(a.begin(), "-q");
     return a;
   };
@@ -286,7 +285,8 @@ TEST(PowerLoss, SeededPowerLossesOverAWholeJobNeverGiveASilentlyWrongOutput) {
       fs::remove(out);
       fs::remove(out.string() + ".partial");
       fs::remove_all(job);
-      const std::string spec = std::to_string(op) + ":" + mode + ":" + std::to_string(op * 3 + m + loss.seed_extra);
+      const std::string spec =
+          std::to_string(op) + ":" + mode + ":" + std::to_string(op * 3 + m + loss.seed_extra);
       const int code = run_cli(args(out, job), {{"SPECSTREAM_POWER_LOSS", spec}}, log);
       const std::string crash_log = slurp(log);
       if (code == 0) {
@@ -295,8 +295,8 @@ TEST(PowerLoss, SeededPowerLossesOverAWholeJobNeverGiveASilentlyWrongOutput) {
         continue;
       }
       EXPECT_EQ(code, 137) << spec << "\n" << crash_log;
-      const std::string tag = "simulated power loss before I/O operation " + std::to_string(op) +
-                              " (";
+      const std::string tag =
+          "simulated power loss before I/O operation " + std::to_string(op) + " (";
       const size_t p = crash_log.find(tag);
       EXPECT_NE(p, std::string::npos) << spec << "\n" << crash_log;
       if (p != std::string::npos && m == 0) {
@@ -352,11 +352,11 @@ TEST(PowerLoss, SeededPowerLossesOverAWholeJobNeverGiveASilentlyWrongOutput) {
   int all = 0, wrong = 0;
   for (const std::string& mode : modes) {
     const Tally& t = tally[mode];
-    std::printf("  %-8s %4d power losses: %3d resumed to byte-identical output (%d of them "
-                "started the job over, %d redid a checkpointed file found missing), %d "
-                "refused with a clear message, %d silently wrong",
-                mode.c_str(), t.crashed, t.identical, t.started_over, t.found_missing, t.refused,
-                t.wrong);
+    std::printf(
+        "  %-8s %4d power losses: %3d resumed to byte-identical output (%d of them "
+        "started the job over, %d redid a checkpointed file found missing), %d "
+        "refused with a clear message, %d silently wrong",
+        mode.c_str(), t.crashed, t.identical, t.started_over, t.found_missing, t.refused, t.wrong);
     if (mode != "drop")
       std::printf("; %llu journal lines lost beyond drop's in %d",
                   static_cast<unsigned long long>(t.journal_lines_lost), t.resumes_losing_lines);

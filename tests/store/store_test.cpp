@@ -1,10 +1,10 @@
 // Tests of the chunked point store: round trips within the documented float rule, chunk
 // boundaries, the LRU bound, determinism, and that every kind of damage (bit flips,
 // truncations, swapped and foreign chunks, failed writes) is a clear error.
+#include <fcntl.h>
 #include <gtest/gtest.h>
 #include <tbb/parallel_for.h>
 #include <tbb/task_arena.h>
-#include <fcntl.h>
 #include <unistd.h>
 
 #include <atomic>
@@ -33,9 +33,9 @@ constexpr uint32_t kAll = kAttrNormal | kAttrColor | kAttrIntensity;
 
 std::string temp_root() {
   static const std::string root = [] {
-    std::string r = (fs::temp_directory_path() / ("specstream_store_test_" +
-                                                  std::to_string(::getpid())))
-                        .string();
+    std::string r =
+        (fs::temp_directory_path() / ("specstream_store_test_" + std::to_string(::getpid())))
+            .string();
     fs::remove_all(r);
     fs::create_directories(r);
     return r;
@@ -205,8 +205,8 @@ TEST(StoreFormat, BytesPerPoint) {
 TEST(StoreRoundTrip, ChunkBoundariesAndAttributes) {
   // Tiny chunks of 7 points: counts below, at, just above, and at multiples of the chunk size.
   for (uint32_t attrs : {0u, uint32_t(kAttrNormal), uint32_t(kAttrNormal | kAttrColor), kAll}) {
-    for (size_t n : {size_t(0), size_t(1), size_t(6), size_t(7), size_t(8), size_t(49),
-                     size_t(700), size_t(1001)}) {
+    for (size_t n : {size_t(0), size_t(1), size_t(6), size_t(7), size_t(8), size_t(49), size_t(700),
+                     size_t(1001)}) {
       for (size_t piece : {size_t(1), size_t(5), size_t(1000)}) {
         SCOPED_TRACE("attrs " + std::to_string(attrs) + " n " + std::to_string(n) + " piece " +
                      std::to_string(piece));
@@ -531,11 +531,12 @@ TEST_F(StoreIntegrity, EveryRandomBitFlipIsDetected) {
     }
     ::close(fd);
   }
-  std::printf("[ metric ] bit flips (%s, points.bin %zu B, manifest.bin %zu B): %llu tried, "
-              "%llu detected by reads, %llu by verify (%llu checked on their chunk alone)\n",
-              plan.exhaustive ? "every bit" : "seeded", points_.size(), manifest_.size(),
-              (unsigned long long)tried, (unsigned long long)by_read,
-              (unsigned long long)by_verify, (unsigned long long)chunk_local);
+  std::printf(
+      "[ metric ] bit flips (%s, points.bin %zu B, manifest.bin %zu B): %llu tried, "
+      "%llu detected by reads, %llu by verify (%llu checked on their chunk alone)\n",
+      plan.exhaustive ? "every bit" : "seeded", points_.size(), manifest_.size(),
+      (unsigned long long)tried, (unsigned long long)by_read, (unsigned long long)by_verify,
+      (unsigned long long)chunk_local);
   EXPECT_EQ(by_read, tried);
   EXPECT_EQ(by_verify, tried);
 }
@@ -547,7 +548,8 @@ TEST_F(StoreIntegrity, EveryZeroedPageIsDetected) {
     const std::vector<uint8_t>& orig = file == 0 ? points_ : manifest_;
     for (size_t at = 0; at < orig.size(); at += 4096) {
       std::vector<uint8_t> bytes = orig;
-      std::fill(bytes.begin() + long(at), bytes.begin() + long(std::min(at + 4096, bytes.size())), 0);
+      std::fill(bytes.begin() + long(at), bytes.begin() + long(std::min(at + 4096, bytes.size())),
+                0);
       spit(dir_ + "/" + name, bytes);
       ++blocks;
       EXPECT_FALSE(read_everything(dir_).empty()) << name << " block at " << at;
@@ -572,8 +574,9 @@ TEST_F(StoreIntegrity, VerifyReportsEveryDamagedChunk) {
     EXPECT_EQ(rep.damaged[i].offset, clean.chunk_info(want[i]).offset);
     EXPECT_NE(rep.damaged[i].file.find("points.bin"), std::string::npos);
     EXPECT_NE(rep.damaged[i].message.find("chunk " + std::to_string(want[i])), std::string::npos);
-    EXPECT_NE(rep.damaged[i].message.find("offset " + std::to_string(clean.chunk_info(want[i]).offset)),
-              std::string::npos)
+    EXPECT_NE(
+        rep.damaged[i].message.find("offset " + std::to_string(clean.chunk_info(want[i]).offset)),
+        std::string::npos)
         << rep.damaged[i].message;
   }
   EXPECT_NO_THROW(r.chunk(0));
@@ -737,10 +740,11 @@ TEST(StoreFaults, FailedWriteFsyncRenameLeavesNothing) {
       }
     }
   }
-  std::printf("[ metric ] fault injection: %d failed writes/fsyncs/renames (%llu/%llu/%llu sites), "
-              "all clean\n",
-              failures, (unsigned long long)counts[0], (unsigned long long)counts[1],
-              (unsigned long long)counts[2]);
+  std::printf(
+      "[ metric ] fault injection: %d failed writes/fsyncs/renames (%llu/%llu/%llu sites), "
+      "all clean\n",
+      failures, (unsigned long long)counts[0], (unsigned long long)counts[1],
+      (unsigned long long)counts[2]);
 }
 
 // Run with --gtest_also_run_disabled_tests: throughput on 20 M generated points, with and
@@ -763,10 +767,11 @@ TEST(StoreBenchmark, DISABLED_Throughput20M) {
     auto t2 = std::chrono::steady_clock::now();
     const double tw = std::chrono::duration<double>(t1 - t0).count();
     const double tr = std::chrono::duration<double>(t2 - t1).count();
-    std::printf("[ metric ] shuffle %d: append+commit %.1f M points/s (%.2f s), ratio %.2f; "
-                "sequential read %.1f M points/s (%.2f s) [%g]\n",
-                int(shuffle), n / tw / 1e6, tw, double(s.raw_bytes) / s.compressed_bytes,
-                n / tr / 1e6, tr, sum);
+    std::printf(
+        "[ metric ] shuffle %d: append+commit %.1f M points/s (%.2f s), ratio %.2f; "
+        "sequential read %.1f M points/s (%.2f s) [%g]\n",
+        int(shuffle), n / tw / 1e6, tw, double(s.raw_bytes) / s.compressed_bytes, n / tr / 1e6, tr,
+        sum);
     fs::remove_all(dir);
   }
 }
