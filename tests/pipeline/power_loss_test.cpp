@@ -256,17 +256,30 @@ TEST(PowerLoss, SeededPowerLossesOverAWholeJobNeverGiveASilentlyWrongOutput) {
   const std::vector<std::string> modes = {"drop", "tear", "unrename"};
   // `drop` and `unrename` are fixed by the operation; `tear` also by its seed (which file is
   // torn, and where). SPECSTREAM_POWER_LOSS_TEARS=R tears each crash point R times with R
-  // seeds (the long size: every operation, R = 14, over 10,000 losses).
+  // seeds (the long size: every operation, R = 14, over 10,000 losses). The losses run in
+  // rounds: the first has every crash point in all three modes, each later one a tear of every
+  // point with a new seed, so a long run stopped early has still covered every point in every
+  // mode. SPECSTREAM_POWER_LOSS_SHARD=i/n runs the crash points with index i mod n only (one
+  // process per core).
   int tears = 1;
   if (const char* n = std::getenv("SPECSTREAM_POWER_LOSS_TEARS"); n && *n)
     tears = std::max(1, std::atoi(n));
+  int shard = 0, shards = 1;
+  if (const char* sh = std::getenv("SPECSTREAM_POWER_LOSS_SHARD"); sh && *sh)
+    ASSERT_EQ(std::sscanf(sh, "%d/%d", &shard, &shards), 2) << sh;
   struct Loss {
+    uint64_t op;
     size_t mode;
     uint64_t seed_extra;
   };
-  std::vector<Loss> per_point = {{0, 0}};
-  for (int r = 0; r < tears; ++r) per_point.push_back({1, uint64_t(r) * 1000003u});
-  per_point.push_back({2, 0});
+  std::vector<Loss> schedule;
+  for (int r = 0; r < tears; ++r)
+    for (size_t i = 0; i < at.size(); ++i) {
+      if (int(i % size_t(shards)) != shard) continue;
+      if (r == 0) schedule.push_back({at[i], 0, 0});
+      schedule.push_back({at[i], 1, uint64_t(r) * 1000003u});
+      if (r == 0) schedule.push_back({at[i], 2, 0});
+    }
   struct Tally {
     int crashed = 0, identical = 0, refused = 0, wrong = 0, not_reached = 0, started_over = 0;
     uint64_t journal_lines_lost = 0;  // against drop at the same operation
@@ -276,9 +289,24 @@ TEST(PowerLoss, SeededPowerLossesOverAWholeJobNeverGiveASilentlyWrongOutput) {
   std::map<std::string, Tally> tally;
   std::map<std::string, int> hit_kinds;
   std::vector<std::string> refusals, losing;
-  for (uint64_t op : at) {
-    size_t drop_lines = 0;
-    for (const Loss& loss : per_point) {
+  std::map<uint64_t, size_t> drop_lines_at;  // journal lines `drop` left at each operation
+  size_t done = 0;
+  for (const Loss& loss : schedule) {
+    if (done++ % 250 == 0 && done > 1) {
+      int identical = 0, refused = 0, bad = 0;
+      for (const auto& [mode, t] : tally) {
+        identical += t.identical;
+        refused += t.refused;
+        bad += t.wrong + t.not_reached;
+      }
+      std::printf(
+          "  ... %zu of %zu power losses: %d byte-identical, %d refused, %d failed, %.0f s\n",
+          done - 1, schedule.size(), identical, refused, bad,
+          std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count());
+      std::fflush(stdout);
+    }
+    const uint64_t op = loss.op;
+    {
       const size_t m = loss.mode;
       const std::string& mode = modes[m];
       Tally& t = tally[mode];
@@ -305,8 +333,9 @@ TEST(PowerLoss, SeededPowerLossesOverAWholeJobNeverGiveASilentlyWrongOutput) {
       }
       ++t.crashed;
       const size_t lines = fs::exists(job / "journal.log") ? count_lines(job / "journal.log") : 0;
+      const size_t drop_lines = drop_lines_at[op];
       if (m == 0) {
-        drop_lines = lines;
+        drop_lines_at[op] = lines;
       } else if (lines < drop_lines) {
         t.journal_lines_lost += drop_lines - lines;
         ++t.resumes_losing_lines;
@@ -371,6 +400,6 @@ TEST(PowerLoss, SeededPowerLossesOverAWholeJobNeverGiveASilentlyWrongOutput) {
   std::printf("%d simulated power losses in %.1f s: %d passed, %d failed\n", all, seconds,
               all - wrong, wrong);
   EXPECT_EQ(wrong, 0);
-  EXPECT_EQ(all, crashes * int(per_point.size()));
+  EXPECT_EQ(all, int(schedule.size()));
   if (!HasFailure()) fs::remove_all(dir);
 }
