@@ -1,5 +1,5 @@
 // Pieces the engine's phases share: timing, the private-memory sampler, store range reads, the
-// bounded LRU cache and the ordered flow-graph stream. Internal to the pipeline module.
+// bounded next-use cache and the ordered flow-graph stream. Internal to the pipeline module.
 #pragma once
 
 #include <tbb/flow_graph.h>
@@ -12,7 +12,6 @@
 #include <condition_variable>
 #include <future>
 #include <limits>
-#include <list>
 #include <memory>
 #include <mutex>
 #include <set>
@@ -126,59 +125,6 @@ class CoveringWalk {
 
  private:
   std::vector<size_t> cursor_;
-};
-
-// A bounded LRU cache of shared values keyed by patch id; values are made outside the lock
-// (two threads may make the same one: the results are identical, one is kept).
-template <class Value>
-class LruCache {
- public:
-  explicit LruCache(uint64_t capacity) : capacity_(capacity) {}
-  template <class Make, class Size>
-  std::shared_ptr<const Value> get(uint32_t key, Make&& make, Size&& size_of) {
-    {
-      std::lock_guard lock(mutex_);
-      auto it = map_.find(key);
-      if (it != map_.end()) {
-        order_.splice(order_.begin(), order_, it->second.where);
-        return it->second.value;
-      }
-    }
-    std::shared_ptr<const Value> v = make();
-    const uint64_t bytes = size_of(*v);
-    std::lock_guard lock(mutex_);
-    ++made_;
-    auto it = map_.find(key);
-    if (it != map_.end()) return it->second.value;
-    order_.push_front(key);
-    map_.emplace(key, Entry{v, bytes, order_.begin()});
-    bytes_ += bytes;
-    while (bytes_ > capacity_ && order_.size() > 1) {
-      const uint32_t victim = order_.back();
-      order_.pop_back();
-      auto vit = map_.find(victim);
-      bytes_ -= vit->second.bytes;
-      map_.erase(vit);
-    }
-    return v;
-  }
-  uint64_t made() const {
-    std::lock_guard lock(mutex_);
-    return made_;
-  }
-
- private:
-  struct Entry {
-    std::shared_ptr<const Value> value;
-    uint64_t bytes;
-    std::list<uint32_t>::iterator where;
-  };
-  uint64_t capacity_;
-  mutable std::mutex mutex_;
-  std::list<uint32_t> order_;
-  std::unordered_map<uint32_t, Entry> map_;
-  uint64_t bytes_ = 0;
-  uint64_t made_ = 0;
 };
 
 // A bounded cache of shared values keyed by patch id that evicts by next use (Belady's rule)

@@ -1,5 +1,6 @@
 #include "specstream/resample/job_resampler.hpp"
 
+#include <tbb/enumerable_thread_specific.h>
 #include <algorithm>
 #include <cerrno>
 #include <cmath>
@@ -7,7 +8,6 @@
 #include <fstream>
 #include <nlohmann/json.hpp>
 #include <numeric>
-#include <tbb/enumerable_thread_specific.h>
 
 #include "../pipeline/engine_internal.hpp"
 #include "specstream/core/error.hpp"
@@ -23,7 +23,9 @@ namespace fs = std::filesystem;
 using pipeline::detail::Clock;
 using pipeline::detail::seconds_since;
 
-inline Eigen::Vector3d pos(const Point& p) { return {p.p[0], p.p[1], p.p[2]}; }
+inline Eigen::Vector3d pos(const Point& p) {
+  return {p.p[0], p.p[1], p.p[2]};
+}
 
 // The same smoothing of the geometry surface and claim margin as the in-memory driver
 // (model_resampler.cpp), so both decide claims and areas alike.
@@ -69,11 +71,13 @@ JobParams read_job_params(const std::string& dir) {
 void require_records(const std::string& dir) {
   if (!fs::is_directory(dir)) throw Error("'" + dir + "' is not a directory");
   if (!fs::exists(job_file(dir, "patches.rec")))
-    throw Error("'" + dir + "' has no patch records (patches.rec): lay it out first with "
-                "`specstream layout STORE --job " + dir + "` or `specstream run IN OUT --job " +
-                dir + "`");
+    throw Error("'" + dir +
+                "' has no patch records (patches.rec): lay it out first with "
+                "`specstream layout STORE --job " +
+                dir + "` or `specstream run IN OUT --job " + dir + "`");
   if (!fs::exists(job_file(dir, "layout.json")) || !fs::exists(job_file(dir, "points.store")))
-    throw Error("'" + dir + "' is not a laid-out job directory (layout.json or points.store "
+    throw Error("'" + dir +
+                "' is not a laid-out job directory (layout.json or points.store "
                 "missing): run `specstream layout` first");
 }
 
@@ -83,13 +87,17 @@ void require_records(const std::string& dir) {
 struct Surfaces {
   blend::PatchSurface geometry, filtered;
   std::vector<uint64_t> overlap_ids;
+  std::vector<uint32_t> asked_by;  // the patches that need them: the patch and its neighbours
 };
+const std::vector<uint32_t>& asked_by(const Surfaces& s) {
+  return s.asked_by;
+}
 
 uint64_t surfaces_bytes(const Surfaces& s) {
   return sizeof(Surfaces) +
          4 * (s.geometry.height.h.capacity() + s.geometry.weight.h.capacity() +
               s.filtered.height.h.capacity() + s.filtered.weight.h.capacity()) +
-         8 * s.overlap_ids.capacity();
+         8 * s.overlap_ids.capacity() + 4 * s.asked_by.capacity();
 }
 
 void copy_frame(const layout::PatchRecord& r, blend::PatchSurface& s) {
@@ -113,11 +121,13 @@ struct Scratch {
 class Job {
  public:
   Job(const std::string& dir, uint64_t memory)
-      : dir_(dir), params_(read_job_params(dir)),
+      : dir_(dir),
+        params_(read_job_params(dir)),
         plan_(pipeline::plan_memory(memory, pipeline::detail::worker_threads())),
         records_(job_file(dir, "patches.rec")),
         pts_(job_file(dir, "points.store"), reader_options(plan_)),
-        geometry_chain_(std::vector<spectral::FilterSpec>{spectral::parse_filter(kGeometryFilter)}) {
+        geometry_chain_(
+            std::vector<spectral::FilterSpec>{spectral::parse_filter(kGeometryFilter)}) {
     if (records_.file_id() != pts_.store_id())
       throw Error(dir + ": patches.rec does not belong to points.store (different ids)");
     if (records_.count() == 0)
@@ -135,6 +145,9 @@ class Job {
                                        SpectrumProfile* profile) const {
     thread_local spectral::Spectrum spectrum, smooth;
     auto s = std::make_shared<Surfaces>();
+    s->asked_by.reserve(r.neighbours.size() + 1);
+    s->asked_by = r.neighbours;
+    s->asked_by.insert(std::lower_bound(s->asked_by.begin(), s->asked_by.end(), r.id), r.id);
     spectral::FftEngine::instance().forward(r.grid, spectrum, params_.boundary);
     smooth = spectrum;
     geometry_chain_.apply(smooth, smooth.du, smooth.dv, r.spacing);
@@ -260,8 +273,7 @@ JobResampleStats resample_job(const std::string& job_dir, const std::string& out
   pipeline::detail::PeakSampler sampler;
   require_records(job_dir);
   const RateParams rp = options.rate;
-  if (!(rp.max_error > 0) && !(rp.keep_power > 0) && !(rp.factor > 0) &&
-      options.target_points == 0)
+  if (!(rp.max_error > 0) && !(rp.keep_power > 0) && !(rp.factor > 0) && options.target_points == 0)
     throw UsageError("resample_job: give a max error, a kept power, a factor or a target count");
   Job job(job_dir, options.memory);
   const auto& records = job.records();
@@ -286,16 +298,16 @@ JobResampleStats resample_job(const std::string& job_dir, const std::string& out
   std::vector<SpectrumProfile> profiles(search ? np : 0);
   // Smoothed geometry surfaces, shared by pass 1 and the count passes of a search.
   auto geometry =
-      std::make_unique<pipeline::detail::LruCache<Surfaces>>(job.plan().surface_cache);
-  auto geometry_of = [&](uint32_t nb) {
+      std::make_unique<pipeline::detail::NextUseCache<Surfaces>>(job.plan().surface_cache);
+  auto geometry_of = [&](uint32_t nb, uint32_t now) {
     return geometry->get(
-        nb,
+        nb, now,
         [&] {
           layout::PatchRecord q;
           records.read(nb, q);
           return job.make(q, nullptr, nullptr);
         },
-        surfaces_bytes);
+        asked_by, surfaces_bytes);
   };
   pipeline::detail::ordered_stream<RateMsg>(
       0, np, in_flight,
@@ -306,10 +318,11 @@ JobResampleStats resample_job(const std::string& job_dir, const std::string& out
         records.read(id, r);
         // The home's own entry is made here (its profile comes with it).
         auto home = job.make(r, nullptr, &m->profile);
-        geometry->get(id, [&] { return home; }, surfaces_bytes);
+        geometry->get(
+            id, id, [&] { return home; }, asked_by, surfaces_bytes);
         std::vector<std::shared_ptr<const Surfaces>> nbs;
         nbs.reserve(r.neighbours.size());
-        for (uint32_t nb : r.neighbours) nbs.push_back(geometry_of(nb));
+        for (uint32_t nb : r.neighbours) nbs.push_back(geometry_of(nb, id));
         Scratch& s = scratch.local();
         job.load_seen(r, s);
         const std::vector<double> unit(nbs.size(), 1.0);
@@ -370,18 +383,18 @@ JobResampleStats resample_job(const std::string& job_dir, const std::string& out
             m->id = id;
             layout::PatchRecord rec;
             records.read(id, rec);
-            auto home = geometry_of(id);
+            auto home = geometry_of(id, id);
             std::vector<std::shared_ptr<const Surfaces>> nbs;
             std::vector<double> density;
             for (uint32_t nb : rec.neighbours) {
-              nbs.push_back(geometry_of(nb));
+              nbs.push_back(geometry_of(nb, id));
               density.push_back(r[nb].density());
             }
             Scratch& s = scratch.local();
             job.load_seen(rec, s);
-            m->count = count_samples(job.sampling(rec, *home, nbs, density, r[id].density(),
-                                                  r[id].interval, false, s),
-                                     pattern);
+            m->count = count_samples(
+                job.sampling(rec, *home, nbs, density, r[id].density(), r[id].interval, false, s),
+                pattern);
             return m;
           },
           [&](CountMsg& m) { total += m.count; });
@@ -399,7 +412,6 @@ JobResampleStats resample_job(const std::string& job_dir, const std::string& out
     std::vector<SpectrumProfile>().swap(profiles);
   }
 
-
   // ---- Pass 2: band limiting, placement, evaluation, measurement, in patch order.
   geometry.reset();  // its budget goes to the surfaces of pass 2
   t0 = Clock::now();
@@ -412,7 +424,7 @@ JobResampleStats resample_job(const std::string& job_dir, const std::string& out
   uint64_t points_out = 0;
   double t_place = 0, t_eval = 0, t_measure = 0;
   const SamplePattern& pattern = SamplePattern::standard();
-  pipeline::detail::LruCache<Surfaces> surfaces(job.plan().surface_cache);
+  pipeline::detail::NextUseCache<Surfaces> surfaces(job.plan().surface_cache);
   const blend::BlendParams& blend = job.params().blend;
   pipeline::detail::ordered_stream<OutMsg>(
       0, np, in_flight,
@@ -421,27 +433,27 @@ JobResampleStats resample_job(const std::string& job_dir, const std::string& out
         m->id = id;
         layout::PatchRecord r;
         records.read(id, r);
-        auto home = surfaces.get(id, [&] { return job.make(r, &rates[id], nullptr); },
-                                 surfaces_bytes);
+        auto home = surfaces.get(
+            id, id, [&] { return job.make(r, &rates[id], nullptr); }, asked_by, surfaces_bytes);
         std::vector<std::shared_ptr<const Surfaces>> nbs;
         std::vector<double> density;
         nbs.reserve(r.neighbours.size());
         for (uint32_t nb : r.neighbours) {
           nbs.push_back(surfaces.get(
-              nb,
+              nb, id,
               [&] {
                 layout::PatchRecord q;
                 records.read(nb, q);
                 return job.make(q, &rates[nb], nullptr);
               },
-              surfaces_bytes));
+              asked_by, surfaces_bytes));
           density.push_back(rates[nb].density());
         }
         Scratch& s = scratch.local();
         auto ta = Clock::now();
         job.load_seen(r, s);
-        const PatchSampling ctx = job.sampling(r, *home, nbs, density, rates[id].density(),
-                                               rates[id].interval, true, s);
+        const PatchSampling ctx =
+            job.sampling(r, *home, nbs, density, rates[id].density(), rates[id].interval, true, s);
         s.sites.clear();
         place_samples(ctx, pattern, s.sites);
         auto tb = Clock::now();
@@ -508,8 +520,7 @@ JobResampleStats resample_job(const std::string& job_dir, const std::string& out
   }
   stats.estimated_error_rms = node_sum > 0 ? std::sqrt(se / node_sum) : 0;
   stats.signal_power_kept = signal > 0 ? kept / signal : 1;
-  stats.measured_error_rms =
-      stats.points_in == 0 ? 0 : std::sqrt(mse / double(stats.points_in));
+  stats.measured_error_rms = stats.points_in == 0 ? 0 : std::sqrt(mse / double(stats.points_in));
   stats.interval_mean = wsum > 0 ? iv / wsum : 0;
   // Per-patch seconds are thread seconds: turn them into shares of pass 2's wall time.
   const double cpu = t_place + t_eval + t_measure;
