@@ -200,7 +200,7 @@ size_t count_lines(const fs::path& p) {
 // SPECSTREAM_POWER_LOSS_CRASHES=N overrides the number of crash points (long runs).
 TEST(PowerLoss, SeededPowerLossesOverAWholeJobNeverGiveASilentlyWrongOutput) {
   const uint64_t points = kSanitized ? 20000 : 60000;
-  int crashes = kSanitized ? 6 : 40;
+  int crashes = kSanitized ? 6 : 67;  // 201 losses in Release: the plan's CI size (200)
   if (const char* n = std::getenv("SPECSTREAM_POWER_LOSS_CRASHES"); n && *n) crashes = std::atoi(n);
   const fs::path dir = scratch("job");
   const fs::path input = dir / "in.ply", log = dir / "log.txt";
