@@ -265,8 +265,9 @@ TEST(PowerLoss, SeededPowerLossesOverAWholeJobNeverGiveASilentlyWrongOutput) {
   if (const char* n = std::getenv("SPECSTREAM_POWER_LOSS_TEARS"); n && *n)
     tears = std::max(1, std::atoi(n));
   int shard = 0, shards = 1;
-  if (const char* sh = std::getenv("SPECSTREAM_POWER_LOSS_SHARD"); sh && *sh)
+  if (const char* sh = std::getenv("SPECSTREAM_POWER_LOSS_SHARD"); sh && *sh) {
     ASSERT_EQ(std::sscanf(sh, "%d/%d", &shard, &shards), 2) << sh;
+  }
   struct Loss {
     uint64_t op;
     size_t mode;
