@@ -264,6 +264,10 @@ TEST(PowerLoss, SeededPowerLossesOverAWholeJobNeverGiveASilentlyWrongOutput) {
   int tears = 1;
   if (const char* n = std::getenv("SPECSTREAM_POWER_LOSS_TEARS"); n && *n)
     tears = std::max(1, std::atoi(n));
+  // SPECSTREAM_POWER_LOSS_FIRST_ROUND=r starts at round r (a long run continued later).
+  int first_round = 0;
+  if (const char* n = std::getenv("SPECSTREAM_POWER_LOSS_FIRST_ROUND"); n && *n)
+    first_round = std::clamp(std::atoi(n), 0, tears);
   int shard = 0, shards = 1;
   if (const char* sh = std::getenv("SPECSTREAM_POWER_LOSS_SHARD"); sh && *sh) {
     ASSERT_EQ(std::sscanf(sh, "%d/%d", &shard, &shards), 2) << sh;
@@ -274,7 +278,7 @@ TEST(PowerLoss, SeededPowerLossesOverAWholeJobNeverGiveASilentlyWrongOutput) {
     uint64_t seed_extra;
   };
   std::vector<Loss> schedule;
-  for (int r = 0; r < tears; ++r)
+  for (int r = first_round; r < tears; ++r)
     for (size_t i = 0; i < at.size(); ++i) {
       if (int(i % size_t(shards)) != shard) continue;
       if (r == 0) schedule.push_back({at[i], 0, 0});
