@@ -955,9 +955,7 @@ FilterReport phase_filter(Ctx& c, const std::string& output, const spectral::Fil
     grid_nodes[r.id] = uint32_t(r.grid.size());
     s->overlap_ids =
         std::move(r.overlap_ids);  // (the caller needs no more than ranges and neighbours)
-    s->asked_by.reserve(r.neighbours.size() + 1);
-    s->asked_by = r.neighbours;
-    s->asked_by.insert(std::lower_bound(s->asked_by.begin(), s->asked_by.end(), r.id), r.id);
+    s->asked_by = detail::patch_and_neighbours(r.id, r.neighbours);
     return std::shared_ptr<const Surface>(std::move(s));
   };
   auto make_surface = [&](uint32_t id) {

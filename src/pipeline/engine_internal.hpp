@@ -127,6 +127,17 @@ class CoveringWalk {
   std::vector<size_t> cursor_;
 };
 
+// The patches that ask for a patch's surfaces, ascending: the patch and its neighbours (the
+// `uses` of a NextUseCache entry).
+inline std::vector<uint32_t> patch_and_neighbours(uint32_t id,
+                                                  const std::vector<uint32_t>& neighbours) {
+  std::vector<uint32_t> a;
+  a.reserve(neighbours.size() + 1);
+  a = neighbours;
+  a.insert(std::lower_bound(a.begin(), a.end(), id), id);
+  return a;
+}
+
 // A bounded cache of shared values keyed by patch id that evicts by next use (Belady's rule)
 // rather than by last use. Patches ask for values in ascending id order, a few in flight at
 // once, and each value arrives with the ascending ids of the patches that will ask for it
@@ -154,7 +165,6 @@ class NextUseCache {
         lock.unlock();
         return f.get();
       }
-      ++hits_;
       reschedule(key, e, now);
       return e.value;
     }
@@ -181,7 +191,7 @@ class NextUseCache {
     e.value = v;
     e.pending = {};
     e.bytes = bytes;
-    e.uses.assign(uses.begin(), uses.end());
+    e.uses = std::span<const uint32_t>(uses.data(), uses.size());
     e.next = next_use(e.uses, now);
     by_next_.insert({e.next, key});
     bytes_ += bytes;
@@ -193,10 +203,6 @@ class NextUseCache {
     std::lock_guard lock(mutex_);
     return made_;
   }
-  uint64_t hits() const {
-    std::lock_guard lock(mutex_);
-    return hits_;
-  }
 
  private:
   static constexpr uint32_t kNever = std::numeric_limits<uint32_t>::max();
@@ -204,10 +210,10 @@ class NextUseCache {
     Ptr value;  // null while being made
     std::shared_future<Ptr> pending;
     uint64_t bytes = 0;
-    uint32_t next = kNever;  // the next patch after `now` that asks for it
-    std::vector<uint32_t> uses;
+    uint32_t next = kNever;          // the next patch after `now` that asks for it
+    std::span<const uint32_t> uses;  // into *value, which the entry keeps alive
   };
-  static uint32_t next_use(const std::vector<uint32_t>& uses, uint32_t now) {
+  static uint32_t next_use(std::span<const uint32_t> uses, uint32_t now) {
     auto u = std::upper_bound(uses.begin(), uses.end(), now);
     return u == uses.end() ? kNever : *u;
   }
@@ -242,7 +248,6 @@ class NextUseCache {
   std::set<std::pair<uint32_t, uint32_t>> by_next_;  // (next use, key) of the values made
   uint64_t bytes_ = 0;
   uint64_t made_ = 0;
-  uint64_t hits_ = 0;
 };
 
 inline int worker_threads() {

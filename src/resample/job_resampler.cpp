@@ -145,9 +145,7 @@ class Job {
                                        SpectrumProfile* profile) const {
     thread_local spectral::Spectrum spectrum, smooth;
     auto s = std::make_shared<Surfaces>();
-    s->asked_by.reserve(r.neighbours.size() + 1);
-    s->asked_by = r.neighbours;
-    s->asked_by.insert(std::lower_bound(s->asked_by.begin(), s->asked_by.end(), r.id), r.id);
+    s->asked_by = pipeline::detail::patch_and_neighbours(r.id, r.neighbours);
     spectral::FftEngine::instance().forward(r.grid, spectrum, params_.boundary);
     smooth = spectrum;
     geometry_chain_.apply(smooth, smooth.du, smooth.dv, r.spacing);
