@@ -27,10 +27,11 @@
 #include <atomic>
 #include <chrono>
 #include <cmath>
+#include <cstddef>
 #include <filesystem>
 #include <limits>
-#include <cstddef>
 #include <memory>
+#include <span>
 #include <type_traits>
 
 #include "specstream/bsp/bsp_tree.hpp"
@@ -61,33 +62,41 @@ inline bool operator<(const Key& a, const Key& b) {
 inline bool operator<=(const Key& a, const Key& b) {
   return !(b < a);
 }
+// a < b (b comes after a), without branches; the same order as operator<.
+inline bool after(const Key& a, const Key& b) {
+  return (b.x > a.x) | ((b.x == a.x) & (b.idx > a.idx));
+}
 inline auto by_key(int axis) {
   return [axis](const Rec& a, const Rec& b) {
     return a.pt.p[axis] < b.pt.p[axis] || (a.pt.p[axis] == b.pt.p[axis] && a.idx < b.idx);
   };
 }
 
-constexpr uint32_t kBins = 2048;
+constexpr uint32_t kBins = 256;
 // In-core nodes at least this large split their two children in parallel.
 constexpr uint64_t kParallelSplitPoints = 1u << 16;
 
 // Histogram of values in [a, b] with a monotone bin function (so the k-th smallest value lies
 // in the bin where the cumulative count passes k) and the exact min/max value per bin (so a
-// refinement can restart on an interval whose ends are values that occur).
+// refinement can restart on an interval whose ends are values that occur). A bin's count, min
+// and max sit side by side: a split pass adds every point to three histograms of each of its
+// node's children, and with many nodes per pass these arrays outgrow the caches, so one add
+// should touch one cache line, not three.
 template <class T>
 struct Histogram {
+  struct Bin {
+    uint64_t count;
+    T mn, mx;
+  };
   T a{}, b{};
   double scale = 0;
-  std::vector<uint64_t> count;
-  std::vector<T> mn, mx;
+  std::vector<Bin> bins;
 
   void reset(T lo, T hi) {
     a = lo;
     b = hi;
     scale = hi > lo ? double(kBins) / double(hi - lo) : 0.0;
-    count.assign(kBins, 0);
-    mn.assign(kBins, std::numeric_limits<T>::max());
-    mx.assign(kBins, std::numeric_limits<T>::lowest());
+    bins.assign(kBins, Bin{0, std::numeric_limits<T>::max(), std::numeric_limits<T>::lowest()});
   }
   uint32_t bin(T v) const {
     if (!(v > a)) return 0;
@@ -97,13 +106,14 @@ struct Histogram {
     return t >= double(kBins - 1) ? kBins - 1 : uint32_t(t);
   }
   void add(T v) {
-    const uint32_t i = bin(v);
-    ++count[i];
-    mn[i] = std::min(mn[i], v);
-    mx[i] = std::max(mx[i], v);
+    Bin& x = bins[bin(v)];
+    ++x.count;
+    x.mn = std::min(x.mn, v);
+    x.mx = std::max(x.mx, v);
   }
-  static uint64_t bytes() { return kBins * (sizeof(uint64_t) + 2 * sizeof(T)); }
+  static uint64_t bytes() { return kBins * sizeof(Bin); }
 };
+static_assert(sizeof(Histogram<double>::Bin) == sizeof(uint64_t) + 2 * sizeof(double));
 
 // Running account of the buffers charged against memory_bytes.
 struct Accounting {
@@ -331,19 +341,20 @@ struct SideAcc {
   Histogram<double> h[3];
 };
 
-// What one worker gathers in a split pass: per node of the group two sides, and the records
-// inside the node's median interval.
+// What one worker gathers in a split pass: per node of the group two sides. (The records
+// inside the nodes' median intervals go to one shared area.)
 struct SplitAcc {
   std::vector<SideAcc> side;
-  std::vector<std::vector<Rec>> mid;
 };
 
 template <class T>
 void merge_hist(Histogram<T>& into, const Histogram<T>& h) {
   for (uint32_t i = 0; i < kBins; ++i) {
-    into.count[i] += h.count[i];
-    into.mn[i] = std::min(into.mn[i], h.mn[i]);
-    into.mx[i] = std::max(into.mx[i], h.mx[i]);
+    auto& x = into.bins[i];
+    const auto& y = h.bins[i];
+    x.count += y.count;
+    x.mn = std::min(x.mn, y.mn);
+    x.mx = std::max(x.mx, y.mx);
   }
 }
 
@@ -521,15 +532,24 @@ class Builder {
       w.u32(uint32_t(d.child[0]));
       w.u32(uint32_t(d.child[1]));
       w.u32(d.terminal ? 1 : 0);
-      // A frontier node's histogram (48 KiB) saves its resume a pass over the input.
+      // A frontier node's histogram (6 KiB) saves its resume a pass over the input.
       w.u32(d.has_hist ? 1 : 0);
       if (d.has_hist) {
         w.f64(d.hist.a);
         w.f64(d.hist.b);
         w.f64(d.hist.scale);
-        w.vec(d.hist.count);
-        w.vec(d.hist.mn);
-        w.vec(d.hist.mx);
+        // (Stored as three arrays, count, min, max: the state format predates the bins'
+        // interleaving.)
+        std::vector<uint64_t> count(kBins);
+        std::vector<double> mn(kBins), mx(kBins);
+        for (uint32_t b = 0; b < kBins; ++b) {
+          count[b] = d.hist.bins[b].count;
+          mn[b] = d.hist.bins[b].mn;
+          mx[b] = d.hist.bins[b].mx;
+        }
+        w.vec(count);
+        w.vec(mn);
+        w.vec(mx);
       }
     }
     w.vec(level_);
@@ -597,11 +617,13 @@ class Builder {
         d.hist.a = r.f64();
         d.hist.b = r.f64();
         d.hist.scale = r.f64();
-        d.hist.count = r.vec<uint64_t>();
-        d.hist.mn = r.vec<double>();
-        d.hist.mx = r.vec<double>();
-        if (d.hist.count.size() != kBins || d.hist.mn.size() != kBins || d.hist.mx.size() != kBins)
+        const std::vector<uint64_t> count = r.vec<uint64_t>();
+        const std::vector<double> mn = r.vec<double>();
+        const std::vector<double> mx = r.vec<double>();
+        if (count.size() != kBins || mn.size() != kBins || mx.size() != kBins)
           throw FormatError(what + ": bad histogram");
+        d.hist.bins.resize(kBins);
+        for (uint32_t b = 0; b < kBins; ++b) d.hist.bins[b] = {count[b], mn[b], mx[b]};
       }
     }
     // Structure: the root holds every point, children follow their parent and split its
@@ -783,10 +805,12 @@ class Builder {
 
   // The frontier node a point belongs to: down the splits made so far.
   uint32_t descend(const Point& p, uint64_t idx) const {
+    // (Which side a point falls on is a coin toss per level: the comparison is made without
+    // branches, which the branch predictor would get wrong half the time.)
     uint32_t o = 0;
     while (open_[o].child[0] >= 0) {
       const OpenNode& d = open_[o];
-      o = uint32_t(Key{p.p[d.axis], idx} <= d.split ? d.child[0] : d.child[1]);
+      o = uint32_t(d.child[size_t(after(d.split, Key{p.p[d.axis], idx}))]);
     }
     return o;
   }
@@ -824,8 +848,10 @@ class Builder {
       OpenNode& d = open_[need[s]];
       bool first = true;
       for (auto& v : accs) {
-        if (first) d.hist = std::move(v[s]);
-        else merge_hist(d.hist, v[s]);
+        if (first)
+          d.hist = std::move(v[s]);
+        else
+          merge_hist(d.hist, v[s]);
         first = false;
       }
       d.has_hist = true;
@@ -834,18 +860,18 @@ class Builder {
 
   // The interval of the key of rank k from a histogram of coordinates, clipped to [clip_lo,
   // clip_hi] (the interval a refinement started from).
-  static void from_x_hist(Interval& iv, const Histogram<double>& hx, uint64_t k,
-                          const Key& clip_lo, const Key& clip_hi) {
+  static void from_x_hist(Interval& iv, const Histogram<double>& hx, uint64_t k, const Key& clip_lo,
+                          const Key& clip_hi) {
     uint64_t cum = 0;
     for (uint32_t b = 0; b < kBins; ++b) {
-      if (iv.below + cum + hx.count[b] > k) {
+      if (iv.below + cum + hx.bins[b].count > k) {
         iv.below += cum;
-        iv.inside = hx.count[b];
-        iv.lo = std::max(Key{hx.mn[b], 0}, clip_lo);
-        iv.hi = std::min(Key{hx.mx[b], std::numeric_limits<uint64_t>::max()}, clip_hi);
+        iv.inside = hx.bins[b].count;
+        iv.lo = std::max(Key{hx.bins[b].mn, 0}, clip_lo);
+        iv.hi = std::min(Key{hx.bins[b].mx, std::numeric_limits<uint64_t>::max()}, clip_hi);
         return;
       }
-      cum += hx.count[b];
+      cum += hx.bins[b].count;
     }
     throw Error("internal: median rank beyond the histogram count");
   }
@@ -885,8 +911,10 @@ class Builder {
         const Key key{p[i].p[open_[o].axis], idx};
         const Interval& iv = ivs[size_t(s)];
         if (!(iv.lo <= key && key <= iv.hi)) continue;
-        if (by_index(size_t(s))) a.hi[size_t(s)].add(idx);
-        else a.hx[size_t(s)].add(key.x);
+        if (by_index(size_t(s)))
+          a.hi[size_t(s)].add(idx);
+        else
+          a.hx[size_t(s)].add(key.x);
       }
     });
     for (size_t s = 0; s < which.size(); ++s) {
@@ -896,8 +924,10 @@ class Builder {
       if (!by_index(s)) {
         Histogram<double> hx;
         for (Acc& a : accs) {
-          if (first) hx = std::move(a.hx[s]);
-          else merge_hist(hx, a.hx[s]);
+          if (first)
+            hx = std::move(a.hx[s]);
+          else
+            merge_hist(hx, a.hx[s]);
           first = false;
         }
         from_x_hist(iv, hx, ranks[s], lo, hi);
@@ -905,21 +935,23 @@ class Builder {
       }
       Histogram<uint64_t> hix;
       for (Acc& a : accs) {
-        if (first) hix = std::move(a.hi[s]);
-        else merge_hist(hix, a.hi[s]);
+        if (first)
+          hix = std::move(a.hi[s]);
+        else
+          merge_hist(hix, a.hi[s]);
         first = false;
       }
       uint64_t cum = 0;
       bool found = false;
       for (uint32_t b = 0; b < kBins && !found; ++b) {
-        if (iv.below + cum + hix.count[b] > ranks[s]) {
+        if (iv.below + cum + hix.bins[b].count > ranks[s]) {
           iv.below += cum;
-          iv.inside = hix.count[b];
-          iv.lo = Key{lo.x, hix.mn[b]};
-          iv.hi = Key{lo.x, hix.mx[b]};
+          iv.inside = hix.bins[b].count;
+          iv.lo = Key{lo.x, hix.bins[b].mn};
+          iv.hi = Key{lo.x, hix.bins[b].mx};
           found = true;
         }
-        cum += hix.count[b];
+        cum += hix.bins[b].count;
       }
       if (!found) throw Error("internal: median rank beyond the index histogram count");
     }
@@ -992,15 +1024,23 @@ class Builder {
       for (size_t i = 0; i < at.size(); ++i) ivs[at[i]] = sub[i];
     }
 
-    // The split pass.
+    // The split pass. The records inside the intervals go to one area sized by the counts
+    // the histograms gave, node by node; the workers claim slots in it, so the order within a
+    // node depends on the scheduling, but nothing taken from it does (the selection of the
+    // median key, which records lie at or below it, their count, boxes and histograms).
+    // (Per-worker vectors grown by doubling, then merged, held three times as much at the end
+    // of the pass, and left the allocator's per-thread arenas holding it afterwards.)
     set_slots(group);
-    uint64_t inside_total = 0;
-    for (const Interval& iv : ivs) inside_total += iv.inside;
+    std::vector<uint64_t> mid_at(G + 1, 0);
+    for (size_t s = 0; s < G; ++s) mid_at[s + 1] = mid_at[s] + ivs[s].inside;
+    const uint64_t inside_total = mid_at[G];
     acct_.add(inside_total * sizeof(Rec));
+    std::vector<Rec> mid_area(inside_total);
+    std::unique_ptr<std::atomic<uint64_t>[]> mid_fill(new std::atomic<uint64_t>[G]);
+    for (size_t s = 0; s < G; ++s) mid_fill[s].store(0, std::memory_order_relaxed);
     tbb::enumerable_thread_specific<SplitAcc> accs([&] {
       SplitAcc a;
       a.side.resize(2 * G);
-      a.mid.resize(G);
       if (with_hists)
         for (size_t s = 0; s < G; ++s) {
           const Box3& box = open_[group[s]].box;
@@ -1018,16 +1058,13 @@ class Builder {
         if (s < 0) continue;
         const Key key{p[i].p[open_[o].axis], idx};
         const Interval& iv = ivs[size_t(s)];
-        int side;
-        if (key < iv.lo) {
-          side = 0;
-        } else if (iv.hi < key) {
-          side = 1;
-        } else {
-          a.mid[size_t(s)].push_back(Rec{p[i], idx});
+        const bool right = after(iv.hi, key);
+        if (!(right | after(key, iv.lo))) {  // inside the interval (few points)
+          const uint64_t at = mid_fill[size_t(s)].fetch_add(1, std::memory_order_relaxed);
+          if (at < iv.inside) mid_area[mid_at[size_t(s)] + at] = Rec{p[i], idx};
           continue;
         }
-        SideAcc& sa = a.side[2 * size_t(s) + size_t(side)];
+        SideAcc& sa = a.side[2 * size_t(s) + size_t(right)];
         ++sa.count;
         sa.box.add(p[i].p);
         if (with_hists)
@@ -1037,8 +1074,6 @@ class Builder {
     for (size_t s = 0; s < G; ++s) {
       const uint32_t o = group[s];
       SideAcc sides[2];
-      std::vector<Rec> mid;
-      mid.reserve(ivs[s].inside);
       bool first = true;
       for (SplitAcc& a : accs) {
         for (int side = 0; side < 2; ++side) {
@@ -1048,16 +1083,17 @@ class Builder {
           into.box.add(from.box);
           if (with_hists)
             for (int k = 0; k < 3; ++k) {
-              if (first) into.h[k] = std::move(from.h[k]);
-              else merge_hist(into.h[k], from.h[k]);
+              if (first)
+                into.h[k] = std::move(from.h[k]);
+              else
+                merge_hist(into.h[k], from.h[k]);
             }
         }
-        mid.insert(mid.end(), a.mid[s].begin(), a.mid[s].end());
-        std::vector<Rec>().swap(a.mid[s]);
         first = false;
       }
-      if (mid.size() != ivs[s].inside)
+      if (mid_fill[s].load(std::memory_order_relaxed) != ivs[s].inside)
         throw Error("internal: median interval count changed between passes");
+      const std::span<Rec> mid(mid_area.data() + mid_at[s], ivs[s].inside);
       const int axis = open_[o].axis;
       const uint64_t n = open_[o].count, nl = n - n / 2;
       const uint64_t r = ranks[s] - ivs[s].below;
@@ -1096,7 +1132,6 @@ class Builder {
     }
     acct_.sub(inside_total * sizeof(Rec));
   }
-
 
   // ---- stage 1: the streamed splits ------------------------------------------------------
   void split_stage() {
@@ -1162,8 +1197,10 @@ class Builder {
     for (Acc& a : accs) {
       root.box.add(a.box);
       for (int k = 0; k < 3; ++k) {
-        if (first) h[k] = std::move(a.h[k]);
-        else merge_hist(h[k], a.h[k]);
+        if (first)
+          h[k] = std::move(a.h[k]);
+        else
+          merge_hist(h[k], a.h[k]);
       }
       first = false;
     }
@@ -1249,7 +1286,8 @@ class Builder {
       const size_t m = size_t(std::min<uint64_t>(batch, chunks - c0));
       const uint64_t next = c0 + batch;
       const int other = 1 - cur;
-      if (next < chunks) arena_.execute([&] { ahead.run([&, next, other] { decode(next, other); }); });
+      if (next < chunks)
+        arena_.execute([&] { ahead.run([&, next, other] { decode(next, other); }); });
       try {
         for (size_t k = 0; k < m; ++k) {
           const uint64_t first_point = in_.chunk_info(c0 + k).first_point;
@@ -1380,9 +1418,11 @@ class Builder {
     core_.resize(d.count);  // (no fill: every record is read or made below)
     if (open_.size() == 1) {
       Rec* recs = core_.data();
-      chunk_pass([&](const Point* p, size_t m, uint64_t first) {
-        for (size_t i = 0; i < m; ++i) recs[first + i] = Rec{p[i], first + i};
-      }, false);
+      chunk_pass(
+          [&](const Point* p, size_t m, uint64_t first) {
+            for (size_t i = 0; i < m; ++i) recs[first + i] = Rec{p[i], first + i};
+          },
+          false);
       return;
     }
     size_t bi = 0;
@@ -1492,8 +1532,9 @@ class Builder {
       n_ = 0;
     }
     void resize(uint64_t n) {
-      if (n > cap_) throw Error("internal: core area of " + std::to_string(cap_) +
-                                " records asked for " + std::to_string(n));
+      if (n > cap_)
+        throw Error("internal: core area of " + std::to_string(cap_) + " records asked for " +
+                    std::to_string(n));
       n_ = n;
     }
     Rec* data() { return reinterpret_cast<Rec*>(mem_.get()); }
@@ -1568,7 +1609,6 @@ class Builder {
       }
     }
   }
-
 
   const store::StoreReader& in_;
   std::string output_;

@@ -470,6 +470,9 @@ bsp::BlockTree phase_bsp(Ctx& c, const std::string& input_store, LayoutReport& r
   report.seconds_bsp_split = st.seconds_split;
   report.seconds_bsp_distribute = st.seconds_distribute;
   report.seconds_bsp_blocks = st.seconds_emit;
+  report.bsp_passes = st.passes;
+  report.bsp_refine_passes = st.refine_passes;
+  report.bsp_streamed_nodes = st.out_of_core_nodes;
   return tree;
 }
 

@@ -2,6 +2,7 @@
 
 #include <lz4.h>
 
+#include <algorithm>
 #include <cfloat>
 #include <cmath>
 #include <cstdio>
@@ -46,7 +47,9 @@ using bytes::put;
 uint32_t float_arrays(uint32_t a) {
   return 3 + ((a & kAttrNormal) ? 3 : 0) + ((a & kAttrIntensity) ? 1 : 0);
 }
-uint32_t byte_arrays(uint32_t a) { return (a & kAttrColor) ? 3 : 0; }
+uint32_t byte_arrays(uint32_t a) {
+  return (a & kAttrColor) ? 3 : 0;
+}
 
 // ---- manifest ----------------------------------------------------------------------------
 std::vector<uint8_t> serialize_manifest(const Manifest& m) {
@@ -91,29 +94,34 @@ std::vector<uint8_t> serialize_manifest(const Manifest& m) {
 
 Manifest parse_manifest(const uint8_t* d, size_t size, const std::string& path) {
   if (size < 12)
-    fail(path, size, "truncated store manifest: " + std::to_string(size) +
-                         " bytes, too short for the magic and version");
+    fail(path, size,
+         "truncated store manifest: " + std::to_string(size) +
+             " bytes, too short for the magic and version");
   if (std::memcmp(d, kManifestMagic, 8) != 0)
     fail(path, 0, "bad magic: not a specstream store manifest");
   const uint32_t version = get<uint32_t>(d, 8);
   if (version != kFormatVersion)
-    fail(path, 8, "unsupported store format version " + std::to_string(version) +
-                      " (this build reads version " + std::to_string(kFormatVersion) + ")");
+    fail(path, 8,
+         "unsupported store format version " + std::to_string(version) +
+             " (this build reads version " + std::to_string(kFormatVersion) + ")");
   const uint64_t min_size = kManifestHeaderBytes + kManifestTrailerBytes;
   if (size < min_size)
-    fail(path, size, "truncated store manifest: " + std::to_string(size) + " bytes, expected at least " +
-                         std::to_string(min_size));
+    fail(path, size,
+         "truncated store manifest: " + std::to_string(size) + " bytes, expected at least " +
+             std::to_string(min_size));
   const uint64_t n = get<uint64_t>(d, 40);
   // Compare without overflow: n is untrusted until the checksum passes.
   const uint64_t max_n = (size - min_size) / kChunkEntryBytes;
   const uint64_t expected = n <= max_n ? min_size + n * kChunkEntryBytes : 0;
   if (n > max_n || expected != size) {
     if (n > max_n)
-      fail(path, size, "truncated store manifest: it declares " + std::to_string(n) +
-                           " chunks but has room for " + std::to_string(max_n) + " (" +
-                           std::to_string(size) + " bytes)");
-    fail(path, expected, "store manifest has " + std::to_string(size - expected) +
-                             " unexpected trailing bytes after " + std::to_string(n) + " chunks");
+      fail(path, size,
+           "truncated store manifest: it declares " + std::to_string(n) +
+               " chunks but has room for " + std::to_string(max_n) + " (" + std::to_string(size) +
+               " bytes)");
+    fail(path, expected,
+         "store manifest has " + std::to_string(size - expected) +
+             " unexpected trailing bytes after " + std::to_string(n) + " chunks");
   }
   const uint64_t stored = get<uint64_t>(d, size - kManifestTrailerBytes);
   const uint64_t computed = xxh64(d, size - kManifestTrailerBytes, 0);
@@ -125,11 +133,13 @@ Manifest parse_manifest(const uint8_t* d, size_t size, const std::string& path) 
   // The checksum passed; the remaining checks catch a writer bug or a crafted file.
   Manifest m;
   if (get<uint32_t>(d, 12) != kManifestHeaderBytes)
-    fail(path, 12, "manifest header size " + std::to_string(get<uint32_t>(d, 12)) +
-                       " is not " + std::to_string(kManifestHeaderBytes));
+    fail(path, 12,
+         "manifest header size " + std::to_string(get<uint32_t>(d, 12)) + " is not " +
+             std::to_string(kManifestHeaderBytes));
   if (get<uint32_t>(d, 52) != kChunkEntryBytes)
-    fail(path, 52, "manifest chunk entry size " + std::to_string(get<uint32_t>(d, 52)) +
-                       " is not " + std::to_string(kChunkEntryBytes));
+    fail(path, 52,
+         "manifest chunk entry size " + std::to_string(get<uint32_t>(d, 52)) + " is not " +
+             std::to_string(kChunkEntryBytes));
   m.store_id = get<uint64_t>(d, 16);
   m.point_count = get<uint64_t>(d, 24);
   m.attributes = get<uint32_t>(d, 32);
@@ -139,8 +149,9 @@ Manifest parse_manifest(const uint8_t* d, size_t size, const std::string& path) 
     fail(path, 32, "unknown attribute bits " + hex(m.attributes & ~kKnownAttributes));
   if (m.flags & ~kKnownFlags) fail(path, 36, "unknown flag bits " + hex(m.flags & ~kKnownFlags));
   if (m.chunk_points == 0 || m.chunk_points > kMaxChunkPoints)
-    fail(path, 48, "chunk size " + std::to_string(m.chunk_points) + " points is out of range 1.." +
-                       std::to_string(kMaxChunkPoints));
+    fail(path, 48,
+         "chunk size " + std::to_string(m.chunk_points) + " points is out of range 1.." +
+             std::to_string(kMaxChunkPoints));
   for (int k = 0; k < 3; ++k) {
     m.bounds.lo[k] = get<double>(d, 56 + 8 * k);
     m.bounds.hi[k] = get<double>(d, 80 + 8 * k);
@@ -171,22 +182,25 @@ Manifest parse_manifest(const uint8_t* d, size_t size, const std::string& path) 
     }
     c.checksum = get<uint64_t>(d, e + 96);
     if (c.offset != offset)
-      fail(path, e, who + "offset " + std::to_string(c.offset) + " is not " +
-                        std::to_string(offset) + " (chunks are contiguous and in order)");
+      fail(path, e,
+           who + "offset " + std::to_string(c.offset) + " is not " + std::to_string(offset) +
+               " (chunks are contiguous and in order)");
     if (c.point_count == 0 || c.point_count > m.chunk_points)
-      fail(path, e + 16, who + "point count " + std::to_string(c.point_count) +
-                             " is out of range 1.." + std::to_string(m.chunk_points));
+      fail(path, e + 16,
+           who + "point count " + std::to_string(c.point_count) + " is out of range 1.." +
+               std::to_string(m.chunk_points));
     if (uint64_t(c.raw_size) != uint64_t(c.point_count) * bpp)
-      fail(path, e + 12, who + "raw size " + std::to_string(c.raw_size) + " is not " +
-                             std::to_string(c.point_count) + " points x " + std::to_string(bpp) +
-                             " bytes");
+      fail(path, e + 12,
+           who + "raw size " + std::to_string(c.raw_size) + " is not " +
+               std::to_string(c.point_count) + " points x " + std::to_string(bpp) + " bytes");
     // LZ4 expands at most ~255x (each extra match-length byte adds 255 bytes): a larger raw
     // size is impossible, and refusing it bounds what a crafted manifest makes us allocate.
     if (c.compressed_size == 0 ||
         c.compressed_size > uint32_t(LZ4_compressBound(static_cast<int>(c.raw_size))) ||
         uint64_t(c.raw_size) > 256ull * c.compressed_size + 64)
-      fail(path, e + 8, who + "compressed size " + std::to_string(c.compressed_size) +
-                            " is impossible for " + std::to_string(c.raw_size) + " raw bytes");
+      fail(path, e + 8,
+           who + "compressed size " + std::to_string(c.compressed_size) + " is impossible for " +
+               std::to_string(c.raw_size) + " raw bytes");
     for (int k = 0; k < 3; ++k) {
       if (!std::isfinite(c.origin[k]) || !std::isfinite(c.bounds.lo[k]) ||
           !std::isfinite(c.bounds.hi[k]) || c.bounds.lo[k] > c.bounds.hi[k])
@@ -198,14 +212,17 @@ Manifest parse_manifest(const uint8_t* d, size_t size, const std::string& path) 
     raw += c.raw_size;
   }
   if (points != m.point_count)
-    fail(path, 24, "point count " + std::to_string(m.point_count) + " is not the sum over chunks (" +
-                       std::to_string(points) + ")");
+    fail(path, 24,
+         "point count " + std::to_string(m.point_count) + " is not the sum over chunks (" +
+             std::to_string(points) + ")");
   if (raw != m.raw_total)
-    fail(path, 112, "raw byte total " + std::to_string(m.raw_total) + " is not the sum over chunks (" +
-                        std::to_string(raw) + ")");
+    fail(path, 112,
+         "raw byte total " + std::to_string(m.raw_total) + " is not the sum over chunks (" +
+             std::to_string(raw) + ")");
   if (offset != m.points_file_size)
-    fail(path, 104, "points file size " + std::to_string(m.points_file_size) +
-                        " is not the header plus all chunks (" + std::to_string(offset) + ")");
+    fail(path, 104,
+         "points file size " + std::to_string(m.points_file_size) +
+             " is not the header plus all chunks (" + std::to_string(offset) + ")");
   for (int k = 0; k < 3; ++k) {
     // Exact comparison: the union of doubles is exact. An empty store has the empty box.
     if (!(m.bounds.lo[k] == all.lo[k] && m.bounds.hi[k] == all.hi[k]))
@@ -228,23 +245,27 @@ void write_points_header(uint8_t out[kPointsHeaderBytes], uint64_t store_id) {
 void check_points_header(const uint8_t* d, size_t size, uint64_t store_id,
                          const std::string& path) {
   if (size < kPointsHeaderBytes)
-    fail(path, size, "truncated points file: " + std::to_string(size) + " bytes, shorter than its " +
-                         std::to_string(kPointsHeaderBytes) + "-byte header");
+    fail(path, size,
+         "truncated points file: " + std::to_string(size) + " bytes, shorter than its " +
+             std::to_string(kPointsHeaderBytes) + "-byte header");
   if (std::memcmp(d, kPointsMagic, 8) != 0)
     fail(path, 0, "bad magic: not a specstream store points file");
   const uint32_t version = get<uint32_t>(d, 8);
   if (version != kFormatVersion)
-    fail(path, 8, "unsupported store format version " + std::to_string(version) +
-                      " (this build reads version " + std::to_string(kFormatVersion) + ")");
+    fail(path, 8,
+         "unsupported store format version " + std::to_string(version) +
+             " (this build reads version " + std::to_string(kFormatVersion) + ")");
   const uint64_t stored = get<uint64_t>(d, 24), computed = xxh64(d, 24, 0);
   if (stored != computed)
-    fail(path, 24, "points file header checksum mismatch (stored " + hex(stored) + ", computed " +
-                       hex(computed) + ")");
+    fail(path, 24,
+         "points file header checksum mismatch (stored " + hex(stored) + ", computed " +
+             hex(computed) + ")");
   if (get<uint32_t>(d, 12) != kPointsHeaderBytes)
     fail(path, 12, "points file header size is not " + std::to_string(kPointsHeaderBytes));
   if (get<uint64_t>(d, 16) != store_id)
-    fail(path, 16, "points file belongs to another store (id " + hex(get<uint64_t>(d, 16)) +
-                       ", the manifest says " + hex(store_id) + ")");
+    fail(path, 16,
+         "points file belongs to another store (id " + hex(get<uint64_t>(d, 16)) +
+             ", the manifest says " + hex(store_id) + ")");
 }
 
 // ---- chunk codec -------------------------------------------------------------------------
@@ -295,30 +316,34 @@ void encode_raw(const Point* pts, uint32_t n, uint32_t attributes, bool shuffle,
   const size_t float_bytes = size_t(4) * fa * n;
   raw.resize(float_bytes + size_t(byte_arrays(attributes)) * n);
   FloatSink sink{raw.data(), n, size_t(fa) * n, shuffle};
-  for (uint32_t j = 0; j < n; ++j) {
-    const Point& q = pts[j];
-    for (int k = 0; k < 3; ++k) {
-      const double rel = q.p[k] - origin[k];
-      if (!(std::fabs(rel) <= FLT_MAX))
-        throw Error("cannot store point coordinates spanning " + std::to_string(box.extent(k)) +
-                    " units in one chunk: float32 offsets from the chunk centre overflow");
-      sink.put(uint32_t(k), j, static_cast<float>(rel));
+  uint8_t* colour = raw.data() + float_bytes;
+  // In blocks, like decode_raw: each block's points are read from the cache by every array.
+  constexpr uint32_t kBlock = 1024;
+  for (uint32_t j0 = 0; j0 < n; j0 += kBlock) {
+    const uint32_t j1 = std::min(n, j0 + kBlock);
+    for (uint32_t j = j0; j < j1; ++j) {
+      const Point& q = pts[j];
+      for (int k = 0; k < 3; ++k) {
+        const double rel = q.p[k] - origin[k];
+        if (!(std::fabs(rel) <= FLT_MAX))
+          throw Error("cannot store point coordinates spanning " + std::to_string(box.extent(k)) +
+                      " units in one chunk: float32 offsets from the chunk centre overflow");
+        sink.put(uint32_t(k), j, static_cast<float>(rel));
+      }
     }
-  }
-  uint32_t a = 3;
-  if (attributes & kAttrNormal) {
-    for (int k = 0; k < 3; ++k)
-      for (uint32_t j = 0; j < n; ++j) sink.put(a + uint32_t(k), j, pts[j].n[k]);
-    a += 3;
-  }
-  if (attributes & kAttrIntensity) {
-    for (uint32_t j = 0; j < n; ++j) sink.put(a, j, pts[j].intensity);
-    ++a;
-  }
-  if (attributes & kAttrColor) {
-    uint8_t* c = raw.data() + float_bytes;
-    for (int k = 0; k < 3; ++k)
-      for (uint32_t j = 0; j < n; ++j) c[size_t(k) * n + j] = pts[j].rgb[k];
+    uint32_t a = 3;
+    if (attributes & kAttrNormal) {
+      for (int k = 0; k < 3; ++k)
+        for (uint32_t j = j0; j < j1; ++j) sink.put(a + uint32_t(k), j, pts[j].n[k]);
+      a += 3;
+    }
+    if (attributes & kAttrIntensity) {
+      for (uint32_t j = j0; j < j1; ++j) sink.put(a, j, pts[j].intensity);
+      ++a;
+    }
+    if (attributes & kAttrColor)
+      for (int k = 0; k < 3; ++k)
+        for (uint32_t j = j0; j < j1; ++j) colour[size_t(k) * n + j] = pts[j].rgb[k];
   }
   for (int k = 0; k < 3; ++k) info.origin[k] = origin[k];
   info.bounds = box;
@@ -332,31 +357,38 @@ void decode_raw(const uint8_t* raw, const ChunkInfo& info, uint32_t attributes, 
   const uint32_t fa = float_arrays(attributes);
   // The sink only reads through `base`; the cast keeps one helper for both directions.
   FloatSink src{const_cast<uint8_t*>(raw), n, size_t(fa) * n, shuffle};
-  for (size_t j = 0; j < n; ++j) {
-    Point& q = out[j];
-    for (int k = 0; k < 3; ++k) q.p[k] = info.origin[k] + double(src.get(uint32_t(k), j));
-    if (!finite_position(q))  // only a crafted chunk (valid checksum) can get here
-      fail(path, info.offset, "chunk " + std::to_string(info.id) + ": point " +
-                                  std::to_string(j) + " decodes to a non-finite position");
-    q.n[0] = q.n[1] = q.n[2] = 0;
-    q.intensity = 0;
-    q.rgb[0] = q.rgb[1] = q.rgb[2] = 0;
-    q.flags = 0;
-  }
-  uint32_t a = 3;
-  if (attributes & kAttrNormal) {
-    for (int k = 0; k < 3; ++k)
-      for (size_t j = 0; j < n; ++j) out[j].n[k] = src.get(a + uint32_t(k), j);
-    a += 3;
-  }
-  if (attributes & kAttrIntensity) {
-    for (size_t j = 0; j < n; ++j) out[j].intensity = src.get(a, j);
-    ++a;
-  }
-  if (attributes & kAttrColor) {
-    const uint8_t* c = raw + size_t(4) * fa * n;
-    for (int k = 0; k < 3; ++k)
-      for (size_t j = 0; j < n; ++j) out[j].rgb[k] = c[size_t(k) * n + j];
+  const uint8_t* colour = raw + size_t(4) * fa * n;
+  // In blocks of points whose output stays in the cache while every attribute array is read
+  // into it (a whole chunk's points are megabytes: one sweep over them per attribute missed
+  // the cache on every point).
+  constexpr size_t kBlock = 1024;
+  for (size_t j0 = 0; j0 < n; j0 += kBlock) {
+    const size_t j1 = std::min(n, j0 + kBlock);
+    for (size_t j = j0; j < j1; ++j) {
+      Point& q = out[j];
+      for (int k = 0; k < 3; ++k) q.p[k] = info.origin[k] + double(src.get(uint32_t(k), j));
+      if (!finite_position(q))  // only a crafted chunk (valid checksum) can get here
+        fail(path, info.offset,
+             "chunk " + std::to_string(info.id) + ": point " + std::to_string(j) +
+                 " decodes to a non-finite position");
+      q.n[0] = q.n[1] = q.n[2] = 0;
+      q.intensity = 0;
+      q.rgb[0] = q.rgb[1] = q.rgb[2] = 0;
+      q.flags = 0;
+    }
+    uint32_t a = 3;
+    if (attributes & kAttrNormal) {
+      for (int k = 0; k < 3; ++k)
+        for (size_t j = j0; j < j1; ++j) out[j].n[k] = src.get(a + uint32_t(k), j);
+      a += 3;
+    }
+    if (attributes & kAttrIntensity) {
+      for (size_t j = j0; j < j1; ++j) out[j].intensity = src.get(a, j);
+      ++a;
+    }
+    if (attributes & kAttrColor)
+      for (int k = 0; k < 3; ++k)
+        for (size_t j = j0; j < j1; ++j) out[j].rgb[k] = colour[size_t(k) * n + j];
   }
 }
 
@@ -365,21 +397,20 @@ void check_and_decompress(const uint8_t* compressed, const ChunkInfo& info, uint
                           std::vector<uint8_t>& raw) {
   const std::string who =
       "chunk " + std::to_string(info.id) + " of " + std::to_string(chunk_total) + ": ";
-  const uint64_t computed =
-      xxh64(compressed, info.compressed_size, chunk_seed(store_id, info.id));
+  const uint64_t computed = xxh64(compressed, info.compressed_size, chunk_seed(store_id, info.id));
   if (computed != info.checksum)
     fail(path, info.offset,
-         who + "checksum mismatch (recorded " + hex(info.checksum) + ", computed " +
-             hex(computed) + "): the chunk is damaged, misplaced or from another store");
+         who + "checksum mismatch (recorded " + hex(info.checksum) + ", computed " + hex(computed) +
+             "): the chunk is damaged, misplaced or from another store");
   raw.resize(info.raw_size);
-  const int got = LZ4_decompress_safe(reinterpret_cast<const char*>(compressed),
-                                      reinterpret_cast<char*>(raw.data()),
-                                      static_cast<int>(info.compressed_size),
-                                      static_cast<int>(info.raw_size));
+  const int got = LZ4_decompress_safe(
+      reinterpret_cast<const char*>(compressed), reinterpret_cast<char*>(raw.data()),
+      static_cast<int>(info.compressed_size), static_cast<int>(info.raw_size));
   if (got < 0) fail(path, info.offset, who + "LZ4 data is malformed");
   if (uint32_t(got) != info.raw_size)
-    fail(path, info.offset, who + "decompressed to " + std::to_string(got) + " bytes, expected " +
-                                std::to_string(info.raw_size));
+    fail(path, info.offset,
+         who + "decompressed to " + std::to_string(got) + " bytes, expected " +
+             std::to_string(info.raw_size));
 }
 
 }  // namespace format

@@ -24,9 +24,8 @@ pipeline::LayoutReport layout_and_report(const std::string& store, const std::st
                 format_bytes(engine.memory).c_str(), job.c_str(),
                 format_bytes(r.disk_bytes).c_str());
   note(line);
-  note("  peak private memory by phase: BSP " + format_bytes(r.peak_private_bsp) +
-       ", clustering " + format_bytes(r.peak_private_clustering) + ", records " +
-       format_bytes(r.peak_private));
+  note("  peak private memory by phase: BSP " + format_bytes(r.peak_private_bsp) + ", clustering " +
+       format_bytes(r.peak_private_clustering) + ", records " + format_bytes(r.peak_private));
   return r;
 }
 
@@ -66,13 +65,18 @@ CommandRegistration reg("layout", 40, [](CLI::App& app) {
       j["patches"] = r.patches;
       j["cross_block_neighbour_pairs"] = r.cross_block_pairs;
       j["overlap_points"] = r.overlap_points;
+      j["bsp"] = {{"passes", r.bsp_passes},
+                  {"refine_passes", r.bsp_refine_passes},
+                  {"streamed_nodes", r.bsp_streamed_nodes}};
       j["seconds"] = {{"bsp", r.seconds_bsp},
                       {"bsp_streamed_splits", r.seconds_bsp_split},
                       {"bsp_distribution", r.seconds_bsp_distribute},
                       {"bsp_blocks", r.seconds_bsp_blocks},
                       {"clustering", r.seconds_clustering},
-                      {"patch_merging", r.seconds_merging}, {"neighbours", r.seconds_neighbours},
-                      {"sda_and_records", r.seconds_records}, {"total", r.seconds_total}};
+                      {"patch_merging", r.seconds_merging},
+                      {"neighbours", r.seconds_neighbours},
+                      {"sda_and_records", r.seconds_records},
+                      {"total", r.seconds_total}};
       j["points_per_second"] = r.points / r.seconds_total;
       j["peak_private_memory_bytes"] = r.peak_private;
       j["memory_budget_bytes"] = engine.memory;

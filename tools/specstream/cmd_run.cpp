@@ -45,6 +45,9 @@ nlohmann::ordered_json report_json(const RunOptions& o, const pipeline::JobSpec&
   j["blocks"] = r.layout.blocks;
   j["patches"] = r.layout.patches;
   j["cross_block_neighbour_pairs"] = r.layout.cross_block_pairs;
+  j["bsp"] = {{"passes", r.layout.bsp_passes},
+              {"refine_passes", r.layout.bsp_refine_passes},
+              {"streamed_nodes", r.layout.bsp_streamed_nodes}};
   j["seconds"] = {{"bsp", r.layout.seconds_bsp},
                   {"bsp_streamed_splits", r.layout.seconds_bsp_split},
                   {"bsp_distribution", r.layout.seconds_bsp_distribute},
@@ -62,10 +65,11 @@ nlohmann::ordered_json report_json(const RunOptions& o, const pipeline::JobSpec&
                                     {"reconstruction", r.filter.cpu_reconstruction},
                                     {"write", r.filter.cpu_write}};
   j["points_per_second"] = r.seconds > 0 ? r.layout.points / r.seconds : 0.0;
-  j["patch_points"] = {{"min", r.filter.patch_points_min},
-                       {"median", r.filter.patch_points_median},
-                       {"max", r.filter.patch_points_max},
-                       {"mean", r.layout.patches ? double(r.layout.points) / r.layout.patches : 0.0}};
+  j["patch_points"] = {
+      {"min", r.filter.patch_points_min},
+      {"median", r.filter.patch_points_median},
+      {"max", r.filter.patch_points_max},
+      {"mean", r.layout.patches ? double(r.layout.points) / r.layout.patches : 0.0}};
   // Over the patches this run filtered (all of them unless it was resumed in its filter phase).
   j["sda_rms"] = r.filter.sda_rms;
   j["parseval_error_max"] = r.filter.parseval_max;
@@ -113,8 +117,8 @@ void run(const RunOptions& o) {
       if (p.skipped)
         std::snprintf(buf, sizeof buf, " %s done before;", p.name.c_str());
       else if (p.resumed_from)
-        std::snprintf(buf, sizeof buf, " %s %.2f s (from %llu of %llu);", p.name.c_str(),
-                      p.seconds, static_cast<unsigned long long>(p.resumed_from),
+        std::snprintf(buf, sizeof buf, " %s %.2f s (from %llu of %llu);", p.name.c_str(), p.seconds,
+                      static_cast<unsigned long long>(p.resumed_from),
                       static_cast<unsigned long long>(p.items));
       else
         std::snprintf(buf, sizeof buf, " %s %.2f s;", p.name.c_str(), p.seconds);

@@ -28,8 +28,8 @@ namespace specstream::pipeline {
 
 struct EngineParams {
   SpectralParams spectral;
-  uint32_t block_points = 65536;   // points per BSP block (a layout parameter)
-  uint64_t memory = 1ull << 30;    // budget for private memory (bytes)
+  uint32_t block_points = 65536;  // points per BSP block (a layout parameter)
+  uint64_t memory = 1ull << 30;   // budget for private memory (bytes)
   // Points per journaled unit of a resumable run (import, records and output units; layout
   // units are whole blocks, at least one). Checkpoint spacing only: never changes the output.
   // (1 M: every unit costs a few fsyncs in the serial writers, about 7 % of a 20 M point run at
@@ -56,9 +56,13 @@ struct LayoutReport {
   // The BSP phase's stages (wall seconds in this run): streamed splits, distribution into the
   // partition files, the blocks (load, split in core, order, append).
   double seconds_bsp_split = 0, seconds_bsp_distribute = 0, seconds_bsp_blocks = 0;
+  // The BSP's work in this run (bsp::BuildStats): sequential passes over the data, extra
+  // histogram passes that narrowed a median, nodes split by streaming passes.
+  uint32_t bsp_passes = 0;
+  uint64_t bsp_refine_passes = 0, bsp_streamed_nodes = 0;
   uint64_t peak_private = 0;  // largest RssAnon seen while it ran (bytes)
   uint64_t peak_private_bsp = 0, peak_private_clustering = 0;  // the same, up to those phases
-  uint64_t disk_bytes = 0;    // size of the job directory
+  uint64_t disk_bytes = 0;                                     // size of the job directory
 };
 
 struct FilterReport {
@@ -71,8 +75,7 @@ struct FilterReport {
   // Thread seconds per stage (summed over the workers, so they may exceed the wall time), the
   // rows of the paper's Table 1 that processing has: reading records and points, forward DFT,
   // spectral filtering with the inverse DFT, reconstruction (blending at the points), writing.
-  double cpu_read = 0, cpu_dft = 0, cpu_filter_inverse = 0, cpu_reconstruction = 0,
-         cpu_write = 0;
+  double cpu_read = 0, cpu_dft = 0, cpu_filter_inverse = 0, cpu_reconstruction = 0, cpu_write = 0;
   // Over the patches this run filtered: points per patch, the SDA error (RMS over their
   // points) and the Parseval estimate of each patch's change ||x - y||_2 (max, and RMS per
   // grid node), in model units.
@@ -88,8 +91,8 @@ struct FilterReport {
 // Every phase journals units as it goes; a killed or interrupted run continues from the last
 // journaled unit of the phase it was in, re-checking the checksums of what it reuses.
 struct JobSpec {
-  std::string input;    // point file (imported first) or point store
-  std::string output;   // .ply / .xyz / .las / .store; empty = stop after the patch records
+  std::string input;   // point file (imported first) or point store
+  std::string output;  // .ply / .xyz / .las / .store; empty = stop after the patch records
   std::string job_dir;
   std::vector<std::string> filters;  // the filter specs as given (recorded in job.json)
   spectral::FilterChain chain;
@@ -103,14 +106,14 @@ struct JobSpec {
 
 struct PhaseReport {
   std::string name;
-  bool skipped = false;        // done by an earlier run (checked, not redone)
-  uint64_t resumed_from = 0;   // items (points, blocks, patches) done by earlier runs
-  uint64_t items = 0;          // items of the phase in all
-  double seconds = 0;          // this run
+  bool skipped = false;       // done by an earlier run (checked, not redone)
+  uint64_t resumed_from = 0;  // items (points, blocks, patches) done by earlier runs
+  uint64_t items = 0;         // items of the phase in all
+  double seconds = 0;         // this run
 };
 
 struct RunReport {
-  bool resumed = false;          // the job directory held this job already
+  bool resumed = false;  // the job directory held this job already
   bool already_complete = false;
   std::vector<PhaseReport> phases;
   std::vector<std::string> notes;  // what a resume found: damaged checkpoints, redone phases
