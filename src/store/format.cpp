@@ -355,40 +355,61 @@ void decode_raw(const uint8_t* raw, const ChunkInfo& info, uint32_t attributes, 
                 Point* out, const std::string& path) {
   const size_t n = info.point_count;
   const uint32_t fa = float_arrays(attributes);
-  // The sink only reads through `base`; the cast keeps one helper for both directions.
-  FloatSink src{const_cast<uint8_t*>(raw), n, size_t(fa) * n, shuffle};
+  const size_t plane = size_t(fa) * n;  // bytes per byte plane of the shuffled floats
   const uint8_t* colour = raw + size_t(4) * fa * n;
   // In blocks of points whose output stays in the cache while every attribute array is read
   // into it (a whole chunk's points are megabytes: one sweep over them per attribute missed
-  // the cache on every point).
+  // the cache on every point). Each array's block is first gathered into a small buffer by a
+  // loop the compiler vectorises (four byte planes -> floats), then spread over the points.
   constexpr size_t kBlock = 1024;
-  for (size_t j0 = 0; j0 < n; j0 += kBlock) {
-    const size_t j1 = std::min(n, j0 + kBlock);
-    for (size_t j = j0; j < j1; ++j) {
-      Point& q = out[j];
-      for (int k = 0; k < 3; ++k) q.p[k] = info.origin[k] + double(src.get(uint32_t(k), j));
-      if (!finite_position(q))  // only a crafted chunk (valid checksum) can get here
-        fail(path, info.offset,
-             "chunk " + std::to_string(info.id) + ": point " + std::to_string(j) +
-                 " decodes to a non-finite position");
-      q.n[0] = q.n[1] = q.n[2] = 0;
-      q.intensity = 0;
-      q.rgb[0] = q.rgb[1] = q.rgb[2] = 0;
-      q.flags = 0;
+  float vals[kBlock];
+  auto gather = [&](uint32_t array, size_t j0, size_t m) {
+    const size_t at = size_t(array) * n + j0;
+    if (!shuffle) {
+      std::memcpy(vals, raw + 4 * at, 4 * m);
+      return;
     }
+    uint32_t u[kBlock];
+    const uint8_t *b0 = raw + at, *b1 = b0 + plane, *b2 = b1 + plane, *b3 = b2 + plane;
+    for (size_t j = 0; j < m; ++j)
+      u[j] = uint32_t(b0[j]) | uint32_t(b1[j]) << 8 | uint32_t(b2[j]) << 16 |
+             uint32_t(b3[j]) << 24;
+    std::memcpy(vals, u, 4 * m);
+  };
+  for (size_t j0 = 0; j0 < n; j0 += kBlock) {
+    const size_t m = std::min(n - j0, kBlock);
+    Point* q = out + j0;
+    for (size_t j = 0; j < m; ++j) {
+      q[j].n[0] = q[j].n[1] = q[j].n[2] = 0;
+      q[j].intensity = 0;
+      q[j].rgb[0] = q[j].rgb[1] = q[j].rgb[2] = 0;
+      q[j].flags = 0;
+    }
+    for (uint32_t k = 0; k < 3; ++k) {
+      gather(k, j0, m);
+      for (size_t j = 0; j < m; ++j) q[j].p[k] = info.origin[k] + double(vals[j]);
+    }
+    for (size_t j = 0; j < m; ++j)
+      if (!finite_position(q[j]))  // only a crafted chunk (valid checksum) can get here
+        fail(path, info.offset,
+             "chunk " + std::to_string(info.id) + ": point " + std::to_string(j0 + j) +
+                 " decodes to a non-finite position");
     uint32_t a = 3;
     if (attributes & kAttrNormal) {
-      for (int k = 0; k < 3; ++k)
-        for (size_t j = j0; j < j1; ++j) out[j].n[k] = src.get(a + uint32_t(k), j);
+      for (uint32_t k = 0; k < 3; ++k) {
+        gather(a + k, j0, m);
+        for (size_t j = 0; j < m; ++j) q[j].n[k] = vals[j];
+      }
       a += 3;
     }
     if (attributes & kAttrIntensity) {
-      for (size_t j = j0; j < j1; ++j) out[j].intensity = src.get(a, j);
+      gather(a, j0, m);
+      for (size_t j = 0; j < m; ++j) q[j].intensity = vals[j];
       ++a;
     }
     if (attributes & kAttrColor)
       for (int k = 0; k < 3; ++k)
-        for (size_t j = j0; j < j1; ++j) out[j].rgb[k] = colour[size_t(k) * n + j];
+        for (size_t j = 0; j < m; ++j) q[j].rgb[k] = colour[size_t(k) * n + j0 + j];
   }
 }
 
