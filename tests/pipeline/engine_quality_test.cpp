@@ -178,6 +178,10 @@ TEST(EngineReport, StagesPatchStatisticsAndErrorEstimates) {
   EXPECT_LE(sec["bsp_streamed_splits"].get<double>() + sec["bsp_distribution"].get<double>() +
                 sec["bsp_blocks"].get<double>(),
             sec["bsp"].get<double>());
+  // In core the build reads its input once and its output once, and streams nothing.
+  EXPECT_EQ(b["bsp"]["passes"].get<uint32_t>(), 2u);
+  EXPECT_EQ(b["bsp"]["streamed_nodes"].get<uint64_t>(), 0u);
+  EXPECT_EQ(b["bsp"]["refine_passes"].get<uint64_t>(), 0u);
   const auto& pp = b["patch_points"];
   EXPECT_GE(pp["min"].get<uint32_t>(), 1u);
   EXPECT_LE(pp["min"].get<uint32_t>(), pp["median"].get<uint32_t>());
