@@ -1577,9 +1577,36 @@ class Builder {
   }
 
   struct BlockScratch {
-    std::vector<std::pair<uint64_t, uint32_t>> by_index;
+    std::vector<std::pair<uint64_t, uint32_t>> by_index, tmp;
     std::vector<Point> pts;
   };
+
+  // Sorts (index, slot) pairs by index (the indices are distinct, so this is the one order a
+  // comparison sort gives too): least significant digit first, 11 bits a pass, as many passes
+  // as the largest index needs (three up to 2^33 points). A comparison sort of a block's pairs
+  // was a sixth of the block ordering's time.
+  static void sort_by_index(std::vector<std::pair<uint64_t, uint32_t>>& v,
+                            std::vector<std::pair<uint64_t, uint32_t>>& tmp) {
+    constexpr int kDigitBits = 11;
+    constexpr size_t kDigits = size_t(1) << kDigitBits;
+    uint64_t largest = 0;
+    for (const auto& e : v) largest = std::max(largest, e.first);
+    tmp.resize(v.size());
+    uint32_t count[kDigits];
+    for (int shift = 0; shift < 64 && (shift == 0 || (largest >> shift) != 0);
+         shift += kDigitBits) {
+      std::fill(std::begin(count), std::end(count), 0u);
+      for (const auto& e : v) ++count[(e.first >> shift) & (kDigits - 1)];
+      uint32_t sum = 0;
+      for (uint32_t& c : count) {
+        const uint32_t here = c;
+        c = sum;
+        sum += here;
+      }
+      for (const auto& e : v) tmp[count[(e.first >> shift) & (kDigits - 1)]++] = e;
+      v.swap(tmp);
+    }
+  }
 
   // The block's points in their store order: index order first (so the content is the same
   // whichever path produced the block), then the in-core BSP's leaf order. (Sorting 16-byte
@@ -1587,7 +1614,7 @@ class Builder {
   void order_block(const Rec* recs, uint64_t n, BlockScratch& s) const {
     s.by_index.resize(n);
     for (uint32_t i = 0; i < n; ++i) s.by_index[i] = {recs[i].idx, i};
-    std::sort(s.by_index.begin(), s.by_index.end());
+    sort_by_index(s.by_index, s.tmp);
     s.pts.resize(n);
     for (uint64_t i = 0; i < n; ++i) s.pts[i] = recs[s.by_index[i].second].pt;
     BspTree t = build_bsp(std::span<const Point>(s.pts.data(), n), params_.order_leaf_points);
