@@ -1546,6 +1546,48 @@ class Builder {
     uint64_t cap_ = 0, n_ = 0;
   };
 
+  // Puts the nl records of smallest key (coordinate along `axis`, then index) first. Which
+  // records go first is exact; how each side is arranged does not matter to anything built
+  // from it (a block is put in index order before it is ordered, boxes are minima and maxima,
+  // every split below takes the exact median of its side again). Large nodes use a count of
+  // the coordinates in bins over [lo, hi], a selection among the keys of the median's bin only,
+  // and one partition of the records: a selection over the 56-byte records themselves moved
+  // them several times over.
+  static void median_partition(Rec* b, uint64_t n, uint64_t nl, int axis, double lo, double hi) {
+    constexpr uint64_t kMinBinned = 1u << 15;
+    constexpr uint32_t kSplitBins = 4096;
+    if (n < kMinBinned || !(hi > lo)) {
+      std::nth_element(b, b + (nl - 1), b + n, by_key(axis));
+      return;
+    }
+    const double scale = double(kSplitBins) / (hi - lo);
+    auto bin_of = [&](double x) {
+      const double t = (x - lo) * scale;
+      return t >= double(kSplitBins - 1) ? kSplitBins - 1 : (t > 0 ? uint32_t(t) : 0u);
+    };
+    std::vector<uint64_t> count(kSplitBins, 0);
+    for (uint64_t i = 0; i < n; ++i) ++count[bin_of(b[i].pt.p[axis])];
+    const uint64_t rank = nl - 1;  // of the last record that goes first
+    uint32_t k = 0;
+    uint64_t below = 0;
+    while (below + count[k] <= rank) below += count[k++];
+    // A bin holding much of the node (coincident coordinates): select among the records.
+    if (count[k] > n / 16) {
+      std::nth_element(b, b + (nl - 1), b + n, by_key(axis));
+      return;
+    }
+    std::vector<Key> keys;
+    keys.reserve(count[k]);
+    for (uint64_t i = 0; i < n; ++i)
+      if (bin_of(b[i].pt.p[axis]) == k) keys.push_back(Key{b[i].pt.p[axis], b[i].idx});
+    std::nth_element(keys.begin(), keys.begin() + ptrdiff_t(rank - below), keys.end());
+    const Key m = keys[rank - below];
+    Rec* mid = std::partition(b, b + n, [&](const Rec& r) {
+      return !after(m, Key{r.pt.p[axis], r.idx});  // key <= m
+    });
+    if (uint64_t(mid - b) != nl) throw Error("internal: in-core median partition is off");
+  }
+
   // ---- in core ---------------------------------------------------------------------------
   // Node `id` (box set) holds recs[0, n) (recs[0] is store position `base`). The shape of its
   // subtree is laid out already; the splits run in parallel on disjoint ranges, each writing
@@ -1558,7 +1600,7 @@ class Builder {
     const uint64_t n = d.count(), nl = n - n / 2;
     if (n >= kParallelSplitPoints) poll();
     const int axis = d.box.longest_axis();
-    std::nth_element(b, b + (nl - 1), b + n, by_key(axis));
+    median_partition(b, n, nl, axis, d.box.lo[axis], d.box.hi[axis]);
     Box3 lb, rb;
     for (uint64_t i = 0; i < nl; ++i) lb.add(b[i].pt.p);
     for (uint64_t i = nl; i < n; ++i) rb.add(b[i].pt.p);

@@ -305,7 +305,9 @@ TEST(OutOfCoreBsp, RootSplitIsTheExactMedianWithIndexTieBreak) {
 TEST(OutOfCoreBsp, CoincidentPointsForceRefinementAndStayDeterministic) {
   const Scratch scratch("dups");
   const fs::path& dir = scratch.path;
-  std::vector<Point> pts = quantized_cloud(synth::Shape::kSphere, 30000, 11);
+  // (40,000: the in-core root is large enough to be split by binned selection, and half its
+  // points in one bin send it to the selection over the records.)
+  std::vector<Point> pts = quantized_cloud(synth::Shape::kSphere, 40000, 11);
   // Half the points on one spot near the middle of the longest axis.
   for (size_t i = 0; i < pts.size(); i += 2) {
     pts[i].p[0] = 0.0;
