@@ -14,6 +14,7 @@
 #include "specstream/core/error.hpp"
 #include "specstream/core/file_io.hpp"
 #include "specstream/io/point_stream.hpp"
+#include "process_temp_dir.hpp"
 
 namespace fs = std::filesystem;
 using namespace specstream;
@@ -23,15 +24,9 @@ namespace {
 constexpr uint32_t kAttrs = kAttrNormal | kAttrColor | kAttrIntensity;
 
 std::string temp_root() {
-  static const std::string root = [] {
-    const fs::path base =
-        fs::is_directory("/dev/shm") ? fs::path("/dev/shm") : fs::temp_directory_path();
-    std::string r = (base / ("specstream_writer_resume_" + std::to_string(::getpid()))).string();
-    fs::remove_all(r);
-    fs::create_directories(r);
-    return r;
-  }();
-  return root;
+  // Memory-backed when possible: the damage tests rewrite a file many times.
+  static const specstream::test_support::ProcessTempDir root("specstream_writer_resume_");
+  return root.path();
 }
 
 std::string fresh_dir(const std::string& name) {

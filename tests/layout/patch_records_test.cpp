@@ -26,6 +26,7 @@
 #include "specstream/core/file_io.hpp"
 #include "specstream/geom/point.hpp"
 #include "specstream/layout/patch_records.hpp"
+#include "process_temp_dir.hpp"
 
 namespace fs = std::filesystem;
 using namespace specstream;
@@ -34,16 +35,9 @@ using namespace specstream::layout;
 namespace {
 
 std::string temp_root() {
-  static const std::string root = [] {
-    // Memory-backed when possible: the damage tests rewrite a file over a thousand times.
-    const fs::path base =
-        fs::is_directory("/dev/shm") ? fs::path("/dev/shm") : fs::temp_directory_path();
-    std::string r = (base / ("specstream_records_test_" + std::to_string(::getpid()))).string();
-    fs::remove_all(r);
-    fs::create_directories(r);
-    return r;
-  }();
-  return root;
+  // Memory-backed when possible: the damage tests rewrite a file many times.
+  static const specstream::test_support::ProcessTempDir root("specstream_records_test_");
+  return root.path();
 }
 
 std::string fresh_dir(const std::string& name) {

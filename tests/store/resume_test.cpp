@@ -18,6 +18,7 @@
 #include "specstream/core/error.hpp"
 #include "specstream/core/file_io.hpp"
 #include "specstream/store/store.hpp"
+#include "process_temp_dir.hpp"
 
 namespace fs = std::filesystem;
 using namespace specstream;
@@ -29,15 +30,12 @@ constexpr uint32_t kAttrs = kAttrNormal | kAttrColor | kAttrIntensity;
 constexpr uint32_t kChunk = 1000;
 
 std::string temp_root() {
-  static const std::string root = [] {
-    const fs::path base =
-        fs::is_directory("/dev/shm") ? fs::path("/dev/shm") : fs::temp_directory_path();
-    std::string r = (base / ("specstream_store_resume_" + std::to_string(::getpid()))).string();
-    fs::remove_all(r);
-    fs::create_directories(r);
-    return r;
-  }();
-  return root;
+  // Memory-backed when possible: the damage tests rewrite a file many times.
+  // (The child that KilledProcessResumes kills works under the parent's directory.)
+  static const char* child_job = std::getenv("SPECSTREAM_RESUME_CHILD");
+  static const specstream::test_support::ProcessTempDir root("specstream_store_resume_",
+                                                             child_job ? child_job : "");
+  return root.path();
 }
 
 std::string fresh_dir(const std::string& name) {
