@@ -290,18 +290,6 @@ struct FloatSink {
     base[2 * plane + at] = uint8_t(u >> 16);
     base[3 * plane + at] = uint8_t(u >> 24);
   }
-  float get(uint32_t a, size_t j) const {
-    float v;
-    if (!shuffle) {
-      std::memcpy(&v, base + 4 * (a * n + j), 4);
-      return v;
-    }
-    const size_t at = a * n + j;
-    const uint32_t u = uint32_t(base[at]) | uint32_t(base[plane + at]) << 8 |
-                       uint32_t(base[2 * plane + at]) << 16 | uint32_t(base[3 * plane + at]) << 24;
-    std::memcpy(&v, &u, 4);
-    return v;
-  }
 };
 
 }  // namespace
