@@ -1,7 +1,13 @@
 #include "specstream/core/memory.hpp"
 
+#include <algorithm>
+#include <climits>
 #include <cstdio>
 #include <cstring>
+
+#ifdef __GLIBC__
+#include <malloc.h>
+#endif
 
 namespace specstream {
 
@@ -18,6 +24,15 @@ MemoryUse read_memory_use() {
   }
   std::fclose(f);
   return m;
+}
+
+void limit_heap_fragmentation(size_t bytes) {
+#ifdef __GLIBC__
+  // (Setting the threshold also switches its dynamic adjustment off.)
+  mallopt(M_MMAP_THRESHOLD, static_cast<int>(std::min<size_t>(bytes, INT_MAX)));
+#else
+  (void)bytes;
+#endif
 }
 
 }  // namespace specstream

@@ -916,6 +916,8 @@ void phase_records(Ctx& c, const LayoutState& st, LayoutReport& report, PhaseRep
 // ---- filter ----------------------------------------------------------------------------------
 FilterReport phase_filter(Ctx& c, const std::string& output, const spectral::FilterChain& chain,
                           bool ascii, PhaseReport* pr) {
+  // Its cached blocks of mixed sizes and lifetimes would fragment the heap (core/memory.hpp).
+  limit_heap_fragmentation();
   layout::PatchRecordReader records(job_file(c.dir, "patches.rec"));
   store::ReaderOptions ro;
   ro.cache_bytes = c.plan.chunk_cache;
@@ -1014,12 +1016,36 @@ FilterReport phase_filter(Ctx& c, const std::string& output, const spectral::Fil
     w.str(writer->checkpoint());
     c.journal->record("filter", unit++, w.finish());
   };
+  // A patch's output points live in buffers recycled from patch to patch (at most one per
+  // patch in flight is kept): a fresh buffer of ~150 KB would be a fresh mapping, faulted in
+  // page by page, under the heap limit above.
+  struct BufferPool {
+    std::mutex mutex;
+    std::vector<std::vector<Point>> free;
+    std::vector<Point> take() {
+      std::lock_guard lock(mutex);
+      if (free.empty()) return {};
+      std::vector<Point> v = std::move(free.back());
+      free.pop_back();
+      v.clear();
+      return v;
+    }
+    void give(std::vector<Point>&& v, size_t keep) {
+      std::lock_guard lock(mutex);
+      if (free.size() < keep) free.push_back(std::move(v));
+    }
+  } buffers;
   struct Out {
     uint32_t id = 0;
     std::vector<Point> points;
     uint64_t refits = 0;
     uint64_t end = 0;  // store index after the patch's last point
     double sda_rms = 0;
+    BufferPool* pool = nullptr;
+    size_t keep = 0;
+    ~Out() {
+      if (pool) pool->give(std::move(points), keep);
+    }
   };
   Progress progress("filter", pts.count(), "points");
   if (next > 0) {
@@ -1036,6 +1062,9 @@ FilterReport phase_filter(Ctx& c, const std::string& output, const spectral::Fil
       [&](uint32_t id) {
         auto out = std::make_shared<Out>();
         out->id = id;
+        out->points = buffers.take();
+        out->pool = &buffers;
+        out->keep = size_t(c.plan.in_flight) + 2;
         layout::PatchRecord r;
         auto t0 = Clock::now();
         records.read(id, r);  // the interior range and the neighbour list, and the surface
@@ -1192,7 +1221,7 @@ MemoryPlan plan_memory(uint64_t budget, int threads) {
   m.chunk_cache = budget / 8;
   m.surface_cache = budget / 8;
   // The BSP build runs alone (no cache of the later phases is alive yet): half the budget.
-  m.bsp_buffers = budget / 2;
+  m.bsp_buffers = budget / 4;
   // A patch in flight holds its points and its neighbours' candidate points (about 4 MiB for
   // 4,000-point patches with a dozen neighbours); keep the pipeline full but inside a quarter
   // of the budget.

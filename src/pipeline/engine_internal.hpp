@@ -71,6 +71,9 @@ class PeakSampler {
 inline void read_range(const store::StoreReader& s, uint64_t begin, uint64_t count,
                        std::vector<Point>& out) {
   if (count == 0) return;
+  // One allocation of the exact size, not a doubling series of copies (each a fresh mapping
+  // with its page faults, for blocks above the heap's mmap threshold).
+  out.reserve(out.size() + count);
   const uint64_t per = s.chunk_points();
   uint64_t i = begin;
   const uint64_t end = begin + count;

@@ -4,8 +4,13 @@
 #include <filesystem>
 #include <fstream>
 
+#ifdef __GLIBC__
+#include <malloc.h>
+#endif
+
 #include "specstream/core/error.hpp"
 #include "specstream/core/file_io.hpp"
+#include "specstream/core/memory.hpp"
 #include "specstream/core/units.hpp"
 
 using namespace specstream;
@@ -75,4 +80,47 @@ TEST(FileSource, DirectoryIsAClearError) {
   } catch (const Error& e) {
     EXPECT_NE(std::string(e.what()).find("is a directory"), std::string::npos);
   }
+}
+
+// limit_heap_fragmentation() keeps blocks above its threshold out of the heap's arenas even
+// after the C library's own threshold has risen: glibc raises it to the size of any mapped
+// block that is freed, after which a 1 MiB block comes from the heap (mallinfo2's count of
+// mapped blocks does not move); with the limit in force it is mapped again. (A block the heap
+// can serve from free space it already holds is served there; malloc_trim empties it first.)
+TEST(Memory, LargeBlocksAreMappedEvenAfterTheDefaultThresholdRose) {
+#if !defined(__GLIBC__) || defined(__SANITIZE_ADDRESS__)
+  GTEST_SKIP() << "needs glibc's own allocator";
+#else
+  auto mapped_blocks = [] { return mallinfo2().hblks; };
+  auto touch = [](void* p, size_t n) {
+    static_cast<volatile char*>(p)[0] = 1;
+    static_cast<volatile char*>(p)[n - 1] = 1;
+  };
+  constexpr size_t kBlock = size_t(1) << 20;
+  // A freed 4 MiB mapped block raises the default threshold above 1 MiB.
+  void* big = std::malloc(size_t(4) << 20);
+  ASSERT_NE(big, nullptr);
+  touch(big, size_t(4) << 20);
+  std::free(big);
+  const size_t before = mapped_blocks();
+  void* a = std::malloc(kBlock);
+  ASSERT_NE(a, nullptr);
+  touch(a, kBlock);
+  EXPECT_EQ(mapped_blocks(), before) << "the default threshold was expected to have risen";
+  std::free(a);
+  malloc_trim(0);
+
+  limit_heap_fragmentation(64 << 10);
+  void* b = std::malloc(kBlock);
+  ASSERT_NE(b, nullptr);
+  touch(b, kBlock);
+  EXPECT_EQ(mapped_blocks(), before + 1);
+  std::free(b);
+  EXPECT_EQ(mapped_blocks(), before);
+  void* small = std::malloc(16 << 10);  // below the limit: still the heap's
+  ASSERT_NE(small, nullptr);
+  touch(small, 16 << 10);
+  EXPECT_EQ(mapped_blocks(), before);
+  std::free(small);
+#endif
 }

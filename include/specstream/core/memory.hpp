@@ -8,8 +8,6 @@
 #include <cstdint>
 #include <vector>
 
-#include <cstdint>
-
 namespace specstream {
 
 struct MemoryUse {
@@ -19,6 +17,17 @@ struct MemoryUse {
 };
 
 MemoryUse read_memory_use();
+
+// Serves every heap block of at least `bytes` straight from the kernel (mmap) and hands it
+// back on free, where the C library allows it (glibc; elsewhere nothing changes). glibc's
+// default raises that threshold whenever such a block is freed, after which blocks of tens
+// and hundreds of KiB come from the heap's arenas; in the filter phase (decoded records, patch
+// surfaces, a patch's points, cached for different lengths of time) they leave holes there
+// that a long run never gives back: at 200 M points its RssAnon was 340 MiB against a 304 MiB
+// heap peak, 322 MiB with this. Process-wide and not undone (glibc has no way back to the
+// adaptive threshold). Not for phases that allocate large short-lived arrays over and over:
+// each mapping is faulted in afresh, which more than doubled the layout phase's CPU time.
+void limit_heap_fragmentation(size_t bytes = size_t(64) << 10);
 
 // Large arrays that are filled once and then read: asking for transparent huge pages makes
 // them fault in 512 times fewer pages (page faults were a quarter of the in-core pipeline's
