@@ -35,4 +35,10 @@ void limit_heap_fragmentation(size_t bytes) {
 #endif
 }
 
+void release_free_heap() {
+#ifdef __GLIBC__
+  malloc_trim(0);
+#endif
+}
+
 }  // namespace specstream

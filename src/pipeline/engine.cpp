@@ -916,7 +916,10 @@ void phase_records(Ctx& c, const LayoutState& st, LayoutReport& report, PhaseRep
 // ---- filter ----------------------------------------------------------------------------------
 FilterReport phase_filter(Ctx& c, const std::string& output, const spectral::FilterChain& chain,
                           bool ascii, PhaseReport* pr) {
-  // Its cached blocks of mixed sizes and lifetimes would fragment the heap (core/memory.hpp).
+  // Its cached blocks of mixed sizes and lifetimes would fragment the heap, and what the
+  // phases before it (in a whole run) left free there would stay resident under its own peak
+  // (core/memory.hpp).
+  release_free_heap();
   limit_heap_fragmentation();
   layout::PatchRecordReader records(job_file(c.dir, "patches.rec"));
   store::ReaderOptions ro;

@@ -2,7 +2,9 @@
 #include <unistd.h>
 
 #include <filesystem>
+#include <cstring>
 #include <fstream>
+#include <vector>
 
 #ifdef __GLIBC__
 #include <malloc.h>
@@ -122,5 +124,31 @@ TEST(Memory, LargeBlocksAreMappedEvenAfterTheDefaultThresholdRose) {
   touch(small, 16 << 10);
   EXPECT_EQ(mapped_blocks(), before);
   std::free(small);
+#endif
+}
+
+// release_free_heap() gives back the free pages between blocks still in use, which freeing
+// alone leaves resident: 64 MiB of 16 KiB blocks, every other one freed, stay in RssAnon until
+// the call, and most of the freed half leaves it after.
+TEST(Memory, ReleaseFreeHeapReturnsTheHolesBetweenLiveBlocks) {
+#if !defined(__GLIBC__) || defined(__SANITIZE_ADDRESS__)
+  GTEST_SKIP() << "needs glibc's own allocator";
+#else
+  constexpr size_t kBlock = 16 << 10, kBlocks = 4096;  // 64 MiB, below the mmap threshold
+  std::vector<char*> blocks(kBlocks);
+  for (auto& b : blocks) {
+    b = static_cast<char*>(std::malloc(kBlock));
+    ASSERT_NE(b, nullptr);
+    std::memset(b, 1, kBlock);
+  }
+  for (size_t i = 0; i < kBlocks; i += 2) {
+    std::free(blocks[i]);
+    blocks[i] = nullptr;
+  }
+  const uint64_t held = read_memory_use().rss_anon;
+  release_free_heap();
+  const uint64_t after = read_memory_use().rss_anon;
+  EXPECT_GT(held, after + (20u << 20)) << "held " << held << ", after " << after;
+  for (char* b : blocks) std::free(b);
 #endif
 }

@@ -29,6 +29,12 @@ MemoryUse read_memory_use();
 // each mapping is faulted in afresh, which more than doubled the layout phase's CPU time.
 void limit_heap_fragmentation(size_t bytes = size_t(64) << 10);
 
+// Hands the whole free pages inside the heap's arenas back to the kernel (glibc's malloc_trim;
+// elsewhere nothing happens). For a phase boundary: what the phase before left free (holes
+// between blocks that are still in use, which the heap cannot give back by itself) would
+// otherwise stay resident under the next phase's own peak.
+void release_free_heap();
+
 // Large arrays that are filled once and then read: asking for transparent huge pages makes
 // them fault in 512 times fewer pages (page faults were a quarter of the in-core pipeline's
 // time on a virtual machine). Only a hint: where the kernel does not support it, nothing
