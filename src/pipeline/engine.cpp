@@ -1223,7 +1223,10 @@ MemoryPlan plan_memory(uint64_t budget, int threads) {
   MemoryPlan m;
   m.chunk_cache = budget / 8;
   m.surface_cache = budget / 8;
-  // The BSP build runs alone (no cache of the later phases is alive yet): half the budget.
+  // The BSP build runs alone (no cache of the later phases is alive yet), but its in-core area
+  // holds one terminal of the streamed splits, N / 2^k points, between half the area and all
+  // of it depending on N: a quarter of the budget keeps that below the filter phase's use at
+  // every size (half made it the run's peak, 340 MiB at 20 M and 414 MiB at 200 M).
   m.bsp_buffers = budget / 4;
   // A patch in flight holds its points and its neighbours' candidate points (about 4 MiB for
   // 4,000-point patches with a dozen neighbours); keep the pipeline full but inside a quarter
