@@ -1023,6 +1023,8 @@ FilterReport phase_filter(Ctx& c, const std::string& output, const spectral::Fil
   // patch in flight is kept): a fresh buffer of ~150 KB would be a fresh mapping, faulted in
   // page by page, under the heap limit above.
   struct BufferPool {
+    explicit BufferPool(size_t keep_buffers) : keep(keep_buffers) {}
+    size_t keep;
     std::mutex mutex;
     std::vector<std::vector<Point>> free;
     std::vector<Point> take() {
@@ -1033,11 +1035,11 @@ FilterReport phase_filter(Ctx& c, const std::string& output, const spectral::Fil
       v.clear();
       return v;
     }
-    void give(std::vector<Point>&& v, size_t keep) {
+    void give(std::vector<Point>&& v) {
       std::lock_guard lock(mutex);
       if (free.size() < keep) free.push_back(std::move(v));
     }
-  } buffers;
+  } buffers(size_t(c.plan.in_flight) + 2);
   struct Out {
     uint32_t id = 0;
     std::vector<Point> points;
@@ -1045,9 +1047,8 @@ FilterReport phase_filter(Ctx& c, const std::string& output, const spectral::Fil
     uint64_t end = 0;  // store index after the patch's last point
     double sda_rms = 0;
     BufferPool* pool = nullptr;
-    size_t keep = 0;
     ~Out() {
-      if (pool) pool->give(std::move(points), keep);
+      if (pool) pool->give(std::move(points));
     }
   };
   Progress progress("filter", pts.count(), "points");
@@ -1067,7 +1068,6 @@ FilterReport phase_filter(Ctx& c, const std::string& output, const spectral::Fil
         out->id = id;
         out->points = buffers.take();
         out->pool = &buffers;
-        out->keep = size_t(c.plan.in_flight) + 2;
         layout::PatchRecord r;
         auto t0 = Clock::now();
         records.read(id, r);  // the interior range and the neighbour list, and the surface
