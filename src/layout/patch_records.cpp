@@ -13,6 +13,7 @@
 #include "specstream/core/checksum.hpp"
 #include "specstream/core/error.hpp"
 #include "specstream/core/file_io.hpp"
+#include "specstream/core/memory.hpp"
 
 namespace specstream::layout {
 
@@ -333,13 +334,12 @@ void decode_record(const uint8_t* raw, uint64_t size, uint32_t id, PatchRecord& 
 }
 
 // Scratch for a read: one per thread, so concurrent reads share nothing. Kept between reads
-// (a record is tens of KiB); released when a huge record has been read.
+// (a record is tens of KiB); released when an outlier record has been read (core/memory.hpp).
 struct Scratch {
   std::vector<uint8_t> compressed, raw;
   void trim() {
-    constexpr size_t kKeep = 16u << 20;
-    if (compressed.capacity() > kKeep) std::vector<uint8_t>().swap(compressed);
-    if (raw.capacity() > kKeep) std::vector<uint8_t>().swap(raw);
+    trim_scratch(compressed);
+    trim_scratch(raw);
   }
 };
 Scratch& scratch() {

@@ -958,6 +958,7 @@ FilterReport phase_filter(Ctx& c, const std::string& output, const spectral::Fil
     t0 = Clock::now();
     double change = 0;
     filtered_surface(prepared_from(r), spectrum, r.weight, chain, s->surface, &change);
+    trim_scratch(spectrum.c);
     ns_filter += ns_since(t0);
     parseval[r.id] = float(change);
     grid_nodes[r.id] = uint32_t(r.grid.size());

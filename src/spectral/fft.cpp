@@ -1,5 +1,6 @@
 // FFTW plan cache and the forward / inverse transforms of a height grid.
 #include "specstream/core/error.hpp"
+#include "specstream/core/memory.hpp"
 #include "specstream/spectral/spectral.hpp"
 
 #include <fftw3.h>
@@ -68,6 +69,15 @@ struct Buffers {
       cplx_cap = ncu * tv;
     }
     if (!row || !row_c || !col || !cplx) throw Error("FFT: out of memory for work arrays");
+  }
+  // After a transform: a half spectrum larger than the scratch a thread keeps (an outlier
+  // grid's) is given back (core/memory.hpp, trim_scratch); the row and column arrays are small.
+  void trim() {
+    if (cplx_cap * sizeof(fftwf_complex) > kScratchKeepBytes) {
+      fftwf_free(cplx);
+      cplx = nullptr;
+      cplx_cap = 0;
+    }
   }
   ~Buffers() {
     for (void* p : {static_cast<void*>(row), static_cast<void*>(row_c), static_cast<void*>(col),
@@ -238,6 +248,7 @@ void FftEngine::forward(const sda::HeightGrid& grid, Spectrum& out, Boundary bou
       oc[size_t(j) * ncu + k][1] = buf.col[j][1];
     }
   }
+  buf.trim();
 }
 
 void FftEngine::inverse(const Spectrum& in, sda::HeightGrid& grid) {
@@ -282,6 +293,7 @@ void FftEngine::inverse(const Spectrum& in, sda::HeightGrid& grid) {
     float* dst = grid.h.data() + size_t(j) * nu;
     for (int i = 0; i < nu; ++i) dst[i] = float(buf.row[i] * scale + in.trend_at(i - cx, j - cy));
   }
+  buf.trim();
 }
 
 }  // namespace specstream::spectral

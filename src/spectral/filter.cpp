@@ -1,5 +1,6 @@
 // Filter parsing and the transfer functions of FilterChain.
 #include "specstream/core/error.hpp"
+#include "specstream/core/memory.hpp"
 #include "specstream/spectral/spectral.hpp"
 
 #include <algorithm>
@@ -442,6 +443,18 @@ void FilterChain::reconstruct(const Spectrum& spectrum, const sda::PatchFrame& f
   thread_local Spectrum filtered, local;
   thread_local sda::HeightGrid edited, original;
   thread_local std::vector<float> weight;
+  thread_local std::vector<float> base;
+  // Whichever way the call ends, an outlier grid's scratch is not kept (core/memory.hpp).
+  struct Trim {
+    ~Trim() {
+      trim_scratch(filtered.c);
+      trim_scratch(local.c);
+      trim_scratch(edited.h);
+      trim_scratch(original.h);
+      trim_scratch(weight);
+      trim_scratch(base);
+    }
+  } trim;
   FftEngine& fft = FftEngine::instance();
   filtered = spectrum;
   apply(filtered, spectrum.du, spectrum.dv, spacing);
@@ -451,7 +464,6 @@ void FilterChain::reconstruct(const Spectrum& spectrum, const sda::PatchFrame& f
     // Node weights come from the globally filtered surface's world positions; each region's
     // change is taken against that global result, so overlapping regions add. A region that
     // reaches no node of the patch costs nothing more.
-    thread_local std::vector<float> base;
     base = out.h;
     for (const auto& f : specs_) {
       if (!f.region || f.kind == FilterKind::kIdentity) continue;

@@ -127,6 +127,21 @@ TEST(Memory, LargeBlocksAreMappedEvenAfterTheDefaultThresholdRose) {
 #endif
 }
 
+// trim_scratch keeps a scratch array up to the keep size (so warm calls allocate nothing) and
+// gives back one that an outlier input grew beyond it.
+TEST(Memory, TrimScratchGivesBackOnlyWhatIsAboveTheKeepSize) {
+  std::vector<float> typical(1000), outlier(kScratchKeepBytes / sizeof(float) + 1);
+  const float* kept = typical.data();
+  trim_scratch(typical);
+  EXPECT_EQ(typical.data(), kept);
+  EXPECT_EQ(typical.size(), 1000u);
+  trim_scratch(outlier);
+  EXPECT_EQ(outlier.capacity(), 0u);
+  std::vector<double> at_limit(kScratchKeepBytes / sizeof(double));
+  trim_scratch(at_limit);
+  EXPECT_EQ(at_limit.size(), kScratchKeepBytes / sizeof(double));
+}
+
 // release_free_heap() gives back the free pages between blocks still in use, which freeing
 // alone leaves resident: 64 MiB of 16 KiB blocks, every other one freed, stay in RssAnon until
 // the call, and most of the freed half leaves it after.

@@ -1,5 +1,6 @@
 // Tests of the FFT engine, Parseval error, boundary handling, filters and their parsing.
 #include "specstream/core/error.hpp"
+#include "specstream/core/memory.hpp"
 #include "specstream/spectral/spectral.hpp"
 
 #include <gtest/gtest.h>
@@ -154,6 +155,40 @@ TEST(Fft, PlansReusedAndThreadsAgree) {
   t2.join();
   EXPECT_EQ(mismatches.load(), 0);
   for (int n = 6; n < 12; ++n) EXPECT_EQ(run_one(inputs[n]), run_one(inputs[n]));
+}
+
+// A thread keeps the scratch of the transforms and filters it has run (warm calls allocate
+// nothing, above), but not an outlier grid's: after a 400 x 400 patch (mirror spectrum 2.5 MB,
+// held twice: the engine's work array and the filter's copy) the thread holds no more than
+// before, and the small patch after it gives the same bits as the one before it.
+TEST(Fft, AnOutlierGridsScratchIsNotKept) {
+#if !defined(__GLIBC__) || defined(__SANITIZE_ADDRESS__)
+  GTEST_SKIP() << "needs glibc's own allocator";
+#else
+  limit_heap_fragmentation();  // (so that what is freed leaves RssAnon at once)
+  const FilterChain chain(parse_filter_chain("gaussian"));
+  sda::PatchFrame frame;
+  auto run = [&](const HeightGrid& g) {
+    Spectrum s;
+    FftEngine::instance().forward(g, s);
+    HeightGrid out;
+    chain.reconstruct(s, frame, 1.0, out, nullptr);
+    return out.h;
+  };
+  const HeightGrid small = make_grid(41, 29, 1, 1, [](double u, double v) {
+    return std::sin(0.3 * u) * std::cos(0.2 * v) + 0.01 * u * v;
+  });
+  const HeightGrid big = make_grid(400, 400, 1, 1, [](double u, double v) {
+    return std::sin(0.05 * u) * std::cos(0.07 * v);
+  });
+  const std::vector<float> before = run(small);
+  (void)run(small);
+  const uint64_t held = read_memory_use().rss_anon;
+  (void)run(big);
+  const uint64_t after = read_memory_use().rss_anon;
+  EXPECT_LT(after, held + (1u << 20)) << "held " << held << ", after the big grid " << after;
+  EXPECT_EQ(run(small), before);
+#endif
 }
 
 // The choice of the default boundary treatment: Gaussian low-pass of a tilted, off-centre

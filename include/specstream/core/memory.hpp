@@ -54,6 +54,18 @@ void reserve_with_huge_pages(std::vector<T>& v, size_t n) {
   }
 #endif
 }
+// Per-thread scratch that is kept from call to call grows to the largest input a thread has
+// met. In a long run the largest inputs are rare outliers (at 200 M points a few dozen patch
+// grids of 100,000-260,000 cells against a median of a few thousand), and a scratch array
+// that kept their size would hold it on every thread for the rest of the run, so the run's
+// peak would grow with its length. Scratch above `keep_bytes` is given back after use;
+// below it, it is kept (nothing is allocated per call).
+inline constexpr size_t kScratchKeepBytes = size_t(1) << 20;
+template <class T>
+void trim_scratch(std::vector<T>& v, size_t keep_bytes = kScratchKeepBytes) {
+  if (v.capacity() * sizeof(T) > keep_bytes) std::vector<T>().swap(v);
+}
+
 template <class T>
 void resize_with_huge_pages(std::vector<T>& v, size_t n) {
   reserve_with_huge_pages(v, n);
