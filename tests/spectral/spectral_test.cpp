@@ -178,9 +178,8 @@ TEST(Fft, AnOutlierGridsScratchIsNotKept) {
   const HeightGrid small = make_grid(41, 29, 1, 1, [](double u, double v) {
     return std::sin(0.3 * u) * std::cos(0.2 * v) + 0.01 * u * v;
   });
-  const HeightGrid big = make_grid(400, 400, 1, 1, [](double u, double v) {
-    return std::sin(0.05 * u) * std::cos(0.07 * v);
-  });
+  const HeightGrid big = make_grid(
+      400, 400, 1, 1, [](double u, double v) { return std::sin(0.05 * u) * std::cos(0.07 * v); });
   const std::vector<float> before = run(small);
   (void)run(small);
   const uint64_t held = read_memory_use().rss_anon;
