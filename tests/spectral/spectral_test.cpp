@@ -159,8 +159,8 @@ TEST(Fft, PlansReusedAndThreadsAgree) {
 
 // A thread keeps the scratch of the transforms and filters it has run (warm calls allocate
 // nothing, above), but not an outlier grid's: after a 400 x 400 patch (mirror spectrum 2.5 MB,
-// held twice: the engine's work array and the filter's copy) the thread holds no more than
-// before, and the small patch after it gives the same bits as the one before it.
+// held twice: the engine's work array and the filter's copy) the thread holds less than 1 MiB
+// more than before, and the small patch after it gives the same bits as the one before it.
 TEST(Fft, AnOutlierGridsScratchIsNotKept) {
 #if !defined(__GLIBC__) || defined(__SANITIZE_ADDRESS__)
   GTEST_SKIP() << "needs glibc's own allocator";
