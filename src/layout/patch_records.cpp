@@ -269,9 +269,9 @@ void decode_record(const uint8_t* raw, uint64_t size, uint32_t id, PatchRecord& 
     fail("an element count exceeds what its section's bytes can hold");
 
   r.grid.nu = int(side[0]), r.grid.nv = int(side[1]);
-  r.grid.u0 = geo[0], r.grid.v0 = geo[1], r.grid.du = geo[2], r.grid.dv = geo[3];
+  r.grid.set_cells(geo[0], geo[1], geo[2], geo[3]);
   r.weight.nu = int(side[2]), r.weight.nv = int(side[3]);
-  r.weight.u0 = geo[4], r.weight.v0 = geo[5], r.weight.du = geo[6], r.weight.dv = geo[7];
+  r.weight.set_cells(geo[4], geo[5], geo[6], geo[7]);
   r.grid.h.resize(L.grid_values);
   r.weight.h.resize(L.weight_values);
   {

@@ -9,10 +9,8 @@ namespace specstream::sda {
 void HeightGrid::set_geometry(const Rect2& box, GridSize size) {
   nu = std::max(1, size.nu);
   nv = std::max(1, size.nv);
-  u0 = box.u0;
-  v0 = box.v0;
-  du = box.width() > 0 ? box.width() / nu : 1.0;
-  dv = box.height() > 0 ? box.height() / nv : 1.0;
+  set_cells(box.u0, box.v0, box.width() > 0 ? box.width() / nu : 1.0,
+            box.height() > 0 ? box.height() / nv : 1.0);
   h.assign(size_t(nu) * size_t(nv), 0.0f);
 }
 
@@ -52,8 +50,8 @@ void SdaSolver::fit(std::span<const Eigen::Vector3d> uvh, HeightGrid& grid) {
     if (!s.allFinite()) continue;
     int i, j;
     double fx, fy;
-    HeightGrid::locate(s.x(), grid.u0, grid.du, nu, i, fx);
-    HeightGrid::locate(s.y(), grid.v0, grid.dv, nv, j, fy);
+    HeightGrid::locate(s.x(), grid.u0, grid.inv_du, nu, i, fx);
+    HeightGrid::locate(s.y(), grid.v0, grid.inv_dv, nv, j, fy);
     const int i1 = std::min(i + 1, nu - 1), j1 = std::min(j + 1, nv - 1);
     const double h = s.z();
     const double w00 = (1 - fx) * (1 - fy), w10 = fx * (1 - fy), w01 = (1 - fx) * fy,

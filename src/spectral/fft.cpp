@@ -278,10 +278,7 @@ void FftEngine::inverse(const Spectrum& in, sda::HeightGrid& grid) {
 
   grid.nu = nu;
   grid.nv = nv;
-  grid.u0 = in.u0;
-  grid.v0 = in.v0;
-  grid.du = in.du;
-  grid.dv = in.dv;
+  grid.set_cells(in.u0, in.v0, in.du, in.dv);
   grid.h.resize(size_t(nu) * nv);
   const double scale = 1.0 / (double(tu) * tv);
   const double cx = 0.5 * (nu - 1), cy = 0.5 * (nv - 1);

@@ -86,8 +86,8 @@ double wild_double(std::mt19937_64& rng) {
 
 void random_grid(std::mt19937_64& rng, sda::HeightGrid& g, int nu, int nv) {
   g.nu = nu, g.nv = nv;
-  g.u0 = wild_double(rng), g.v0 = wild_double(rng), g.du = wild_double(rng);
-  g.dv = wild_double(rng);
+  const double u0 = wild_double(rng), v0 = wild_double(rng), du = wild_double(rng);
+  g.set_cells(u0, v0, du, wild_double(rng));
   g.h.resize(size_t(nu) * size_t(nv));
   const bool raw_bits = rng() % 3 == 0;
   for (float& f : g.h)

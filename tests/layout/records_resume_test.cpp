@@ -48,7 +48,7 @@ void write_bytes(const std::string& path, const std::string& b) {
 
 void grid(std::mt19937_64& rng, sda::HeightGrid& g, int n) {
   g.nu = g.nv = n;
-  g.u0 = -0.5, g.v0 = -0.25, g.du = 1.0 / std::max(1, n), g.dv = g.du;
+  g.set_cells(-0.5, -0.25, 1.0 / std::max(1, n), 1.0 / std::max(1, n));
   g.h.resize(size_t(n) * size_t(n));
   std::normal_distribution<double> noise(0, 1e-3);
   for (size_t i = 0; i < g.h.size(); ++i) g.h[i] = float(std::sin(0.1 * double(i)) + noise(rng));

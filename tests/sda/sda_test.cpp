@@ -221,6 +221,26 @@ TEST(Grid, SampleIsBilinearWithSlopes) {
   EXPECT_NEAR(g.sample(100, 100), g.at(7, 5), 1e-6);
 }
 
+// sample() multiplies by the inverse cell sizes: set_cells must keep them with du and dv, or a
+// grid whose cells were set after set_geometry (a decoded record, an inverse FFT) would be
+// sampled with the old spacing.
+TEST(Grid, SetCellsKeepsTheInverseCellSizesSampleUses) {
+  HeightGrid g;
+  g.set_geometry({0, 0, 1, 1}, {4, 4});
+  EXPECT_DOUBLE_EQ(g.inv_du, 4.0);
+  for (int j = 0; j < 4; ++j)
+    for (int i = 0; i < 4; ++i) g.at(i, j) = float(i + 10 * j);
+  g.set_cells(-2.0, 1.0, 0.5, 0.25);
+  EXPECT_DOUBLE_EQ(g.inv_du, 2.0);
+  EXPECT_DOUBLE_EQ(g.inv_dv, 4.0);
+  // Node (i, j) is now at (-2 + (i + 0.5) * 0.5, 1 + (j + 0.5) * 0.25).
+  double hu = 0, hv = 0;
+  EXPECT_DOUBLE_EQ(g.sample(g.node_u(2), g.node_v(1), &hu, &hv), 12.0);
+  EXPECT_DOUBLE_EQ(hu, 1.0 / 0.5);
+  EXPECT_DOUBLE_EQ(hv, 10.0 / 0.25);
+  EXPECT_DOUBLE_EQ(g.sample(-2.0 + 1.25 * 0.5, 1.0 + 2.5 * 0.25), 20.75);  // (i, j) = (0.75, 2)
+}
+
 namespace {
 
 struct Surface {

@@ -95,7 +95,20 @@ GridSize grid_size(double s1, double s2, size_t n, double kappa = 1.0);
 struct HeightGrid {
   int nu = 0, nv = 0;
   double u0 = 0, v0 = 0, du = 1, dv = 1;
+  // 1 / du and 1 / dv: sample() multiplies by them (the blend samples grids several times per
+  // point, and a division per axis and sample was a measurable share of it). set_geometry and
+  // set_cells keep them; code that writes du or dv must go through set_cells.
+  double inv_du = 1, inv_dv = 1;
   std::vector<float> h;  // nu * nv
+
+  void set_cells(double origin_u, double origin_v, double cell_u, double cell_v) {
+    u0 = origin_u;
+    v0 = origin_v;
+    du = cell_u;
+    dv = cell_v;
+    inv_du = 1.0 / du;
+    inv_dv = 1.0 / dv;
+  }
 
   // Sets the geometry to cover `box` with `size` cells and zero-fills h (keeps capacity).
   void set_geometry(const Rect2& box, GridSize size);
@@ -115,21 +128,21 @@ struct HeightGrid {
   double sample(double u, double v, double* dhdu = nullptr, double* dhdv = nullptr) const {
     int i, j;
     double fx, fy;
-    locate(u, u0, du, nu, i, fx);
-    locate(v, v0, dv, nv, j, fy);
+    locate(u, u0, inv_du, nu, i, fx);
+    locate(v, v0, inv_dv, nv, j, fy);
     const int i1 = std::min(i + 1, nu - 1), j1 = std::min(j + 1, nv - 1);
     const double h00 = at(i, j), h10 = at(i1, j), h01 = at(i, j1), h11 = at(i1, j1);
     const double a = h00 + fx * (h10 - h00);
     const double b = h01 + fx * (h11 - h01);
-    if (dhdu) *dhdu = nu < 2 ? 0.0 : ((1 - fy) * (h10 - h00) + fy * (h11 - h01)) / du;
-    if (dhdv) *dhdv = nv < 2 ? 0.0 : (b - a) / dv;
+    if (dhdu) *dhdu = nu < 2 ? 0.0 : ((1 - fy) * (h10 - h00) + fy * (h11 - h01)) * inv_du;
+    if (dhdv) *dhdv = nv < 2 ? 0.0 : (b - a) * inv_dv;
     return a + fy * (b - a);
   }
 
   // Continuous node index of coordinate t on an axis of n cell-centred nodes, clamped to the
   // node hull, split into a cell index (so that i and i + 1 are nodes) and a fraction in [0, 1].
-  static void locate(double t, double t0, double dt, int n, int& i, double& f) {
-    double x = (t - t0) / dt - 0.5;
+  static void locate(double t, double t0, double inv_dt, int n, int& i, double& f) {
+    double x = (t - t0) * inv_dt - 0.5;
     if (!(x > 0)) x = 0;  // also catches NaN
     if (x > n - 1) x = n - 1;
     if (n < 2) {
