@@ -929,16 +929,26 @@ FilterReport phase_filter(Ctx& c, const std::string& output, const spectral::Fil
     throw Error(c.dir + ": patches.rec does not belong to points.store (different ids)");
   const uint32_t count = records.count();
 
-  // A patch's filtered surface, with the ids of the points its overlap took in.
+  // A patch's filtered surface, with the ids of the points its overlap took in, and what the
+  // patch needs of its record when its own turn comes: a surface made earlier for a neighbour
+  // spares the patch a second read and decompression of its record.
   struct Surface {
     blend::PatchSurface surface;
     std::vector<uint64_t> overlap_ids;
     std::vector<uint32_t> asked_by;  // the patches that need it: itself and its neighbours
+    std::vector<uint32_t> neighbours;
+    std::vector<layout::PointRange> interior_ranges;
+    double sda_rms = 0;
   };
+  // Records are read into recycled objects whose vectors keep their capacity: under the
+  // phase's 64 KiB mmap threshold a fresh grid or id list of a large patch is a fresh mapping,
+  // zeroed, faulted in page by page and unmapped with a TLB shootdown. (Recycling the cached
+  // surfaces too was tried: their capacities grow to the largest patch's, the cache, which
+  // counts capacity, holds fewer of them, and 16 % more surfaces were made again.) Scratch
+  // above kScratchKeepBytes is not kept.
+  detail::Recycler<layout::PatchRecord> record_pool(size_t(c.plan.in_flight) + 2);
   detail::NextUseCache<Surface> surfaces(c.plan.surface_cache);
   auto asked_by = [](const Surface& s) -> const std::vector<uint32_t>& { return s.asked_by; };
-  // From a record already read (the patch's own, which it needs anyway for its ranges and
-  // neighbours: one read and one decompression per patch instead of two).
   // Stage times (thread nanoseconds) and per-patch figures for the report. A surface's
   // Parseval estimate is the same whichever time it is made, so keeping the last one per
   // patch id is deterministic whatever the cache did.
@@ -949,7 +959,7 @@ FilterReport phase_filter(Ctx& c, const std::string& output, const spectral::Fil
   };
   std::vector<float> parseval(count, -1.0f);
   std::vector<uint32_t> grid_nodes(count, 0);
-  auto surface_from = [&](layout::PatchRecord& r) {
+  auto surface_from = [&](const layout::PatchRecord& r) {
     auto s = std::make_shared<Surface>();
     thread_local spectral::Spectrum spectrum;
     auto t0 = Clock::now();
@@ -962,21 +972,29 @@ FilterReport phase_filter(Ctx& c, const std::string& output, const spectral::Fil
     ns_filter += ns_since(t0);
     parseval[r.id] = float(change);
     grid_nodes[r.id] = uint32_t(r.grid.size());
-    s->overlap_ids =
-        std::move(r.overlap_ids);  // (the caller needs no more than ranges and neighbours)
-    s->asked_by = detail::patch_and_neighbours(r.id, r.neighbours);
+    s->overlap_ids.assign(r.overlap_ids.begin(), r.overlap_ids.end());
+    detail::patch_and_neighbours(r.id, r.neighbours, s->asked_by);
+    s->neighbours.assign(r.neighbours.begin(), r.neighbours.end());
+    s->interior_ranges.assign(r.interior_ranges.begin(), r.interior_ranges.end());
+    s->sda_rms = r.sda_rms;
     return std::shared_ptr<const Surface>(std::move(s));
   };
   auto make_surface = [&](uint32_t id) {
-    layout::PatchRecord r;
+    layout::PatchRecord r = record_pool.take();
     const auto t0 = Clock::now();
     records.read(id, r);
     ns_read += ns_since(t0);
-    return surface_from(r);
+    auto s = surface_from(r);
+    trim_scratch(r.grid.h);
+    trim_scratch(r.weight.h);
+    trim_scratch(r.overlap_ids);
+    record_pool.give(std::move(r));
+    return s;
   };
   auto surface_bytes = [](const Surface& s) {
     return sizeof(Surface) + 4 * (s.surface.height.h.capacity() + s.surface.weight.h.capacity()) +
-           8 * s.overlap_ids.capacity() + 4 * s.asked_by.capacity();
+           8 * s.overlap_ids.capacity() + 4 * (s.asked_by.capacity() + s.neighbours.capacity()) +
+           sizeof(layout::PointRange) * s.interior_ranges.capacity();
   };
 
   io::WriteOptions wo;
@@ -1023,24 +1041,8 @@ FilterReport phase_filter(Ctx& c, const std::string& output, const spectral::Fil
   // A patch's output points live in buffers recycled from patch to patch (at most one per
   // patch in flight is kept): a fresh buffer of ~150 KB would be a fresh mapping, faulted in
   // page by page, under the heap limit above.
-  struct BufferPool {
-    explicit BufferPool(size_t keep_buffers) : keep(keep_buffers) {}
-    size_t keep;
-    std::mutex mutex;
-    std::vector<std::vector<Point>> free;
-    std::vector<Point> take() {
-      std::lock_guard lock(mutex);
-      if (free.empty()) return {};
-      std::vector<Point> v = std::move(free.back());
-      free.pop_back();
-      v.clear();
-      return v;
-    }
-    void give(std::vector<Point>&& v) {
-      std::lock_guard lock(mutex);
-      if (free.size() < keep) free.push_back(std::move(v));
-    }
-  } buffers(size_t(c.plan.in_flight) + 2);
+  using BufferPool = detail::Recycler<std::vector<Point>>;
+  BufferPool buffers(size_t(c.plan.in_flight) + 2);
   struct Out {
     uint32_t id = 0;
     std::vector<Point> points;
@@ -1068,44 +1070,41 @@ FilterReport phase_filter(Ctx& c, const std::string& output, const spectral::Fil
         auto out = std::make_shared<Out>();
         out->id = id;
         out->points = buffers.take();
+        out->points.clear();
         out->pool = &buffers;
-        layout::PatchRecord r;
-        auto t0 = Clock::now();
-        records.read(id, r);  // the interior range and the neighbour list, and the surface
-        ns_read += ns_since(t0);
-        out->sda_rms = r.sda_rms;
+        // (The patch's record is read only when its surface is not cached.)
         auto home = surfaces.get(
-            id, id, [&] { return surface_from(r); }, asked_by, surface_bytes);
+            id, id, [&] { return make_surface(id); }, asked_by, surface_bytes);
+        out->sda_rms = home->sda_rms;
         std::vector<std::shared_ptr<const Surface>> nbs;
-        nbs.reserve(r.neighbours.size());
-        for (uint32_t nb : r.neighbours)
+        nbs.reserve(home->neighbours.size());
+        for (uint32_t nb : home->neighbours)
           nbs.push_back(surfaces.get(
               nb, id, [&] { return make_surface(nb); }, asked_by, surface_bytes));
-        t0 = Clock::now();
-        for (const auto& range : r.interior_ranges)
-          read_range(pts, range.begin, range.count, out->points);
+        auto t0 = Clock::now();
+        const auto& ranges = home->interior_ranges;
+        for (const auto& range : ranges) read_range(pts, range.begin, range.count, out->points);
         ns_read += ns_since(t0);
         t0 = Clock::now();
-        out->end = r.interior_ranges.back().begin + r.interior_ranges.back().count;
-        detail::CoveringWalk covering(nbs);
+        out->end = ranges.back().begin + ranges.back().count;
+        detail::CoverMasks covering;
+        covering.build(ranges, nbs);
         std::vector<const blend::PatchSurface*> others;
-        size_t k = 0;
-        for (const auto& range : r.interior_ranges)
-          for (uint64_t g = range.begin; g < range.begin + range.count; ++g, ++k) {
-            others.clear();
-            covering.at(g, nbs, [&](size_t q) { others.push_back(&nbs[q]->surface); });
-            Point& p = out->points[k];
-            const Eigen::Vector3d x(p.p[0], p.p[1], p.p[2]);
-            const Eigen::Vector3d n0(p.n[0], p.n[1], p.n[2]);
-            blend::BlendedPoint b =
-                blend::blend_point(x, home->surface, others, c.params.spectral.blend);
-            const double sign = b.normal.dot(n0) < 0 ? -1.0 : 1.0;
-            for (int a = 0; a < 3; ++a) {
-              p.p[a] = b.position[a];
-              p.n[a] = static_cast<float>(sign * b.normal[a]);
-            }
-            out->refits += b.refitted;
+        for (size_t k = 0; k < out->points.size(); ++k) {
+          others.clear();
+          covering.at(k, [&](size_t q) { others.push_back(&nbs[q]->surface); });
+          Point& p = out->points[k];
+          const Eigen::Vector3d x(p.p[0], p.p[1], p.p[2]);
+          const Eigen::Vector3d n0(p.n[0], p.n[1], p.n[2]);
+          blend::BlendedPoint b =
+              blend::blend_point(x, home->surface, others, c.params.spectral.blend);
+          const double sign = b.normal.dot(n0) < 0 ? -1.0 : 1.0;
+          for (int a = 0; a < 3; ++a) {
+            p.p[a] = b.position[a];
+            p.n[a] = static_cast<float>(sign * b.normal[a]);
           }
+          out->refits += b.refitted;
+        }
         ns_blend += ns_since(t0);
         return out;
       },

@@ -8,6 +8,7 @@
 
 #include <algorithm>
 #include <atomic>
+#include <bit>
 #include <chrono>
 #include <condition_variable>
 #include <future>
@@ -107,39 +108,77 @@ inline void range_spans(const store::StoreReader& s, uint64_t begin, uint64_t co
   }
 }
 
-// The neighbours whose overlap holds each interior point of a patch. The interior ids come in
-// ascending store order and every neighbour's overlap ids are ascending, so one cursor per
-// neighbour walks them alongside: at(g) (g ascending over calls) gives the indices q of the
-// neighbours holding point g.
-class CoveringWalk {
+// The neighbours whose overlap holds each interior point of a patch, one bit per neighbour
+// and point. build() walks every neighbour's ascending overlap ids over the patch's ascending
+// ranges once (each id is looked at once, or skipped by a binary search), instead of testing
+// every neighbour at every point; at(k) then visits the k-th point's neighbours in ascending
+// index q, the order of `nbs`.
+class CoverMasks {
  public:
-  template <class Neighbours>
-  explicit CoveringWalk(const Neighbours& nbs) : cursor_(nbs.size(), 0) {}
-  // `nbs[q]->overlap_ids` ascending; calls take(q) for every neighbour that holds g.
-  template <class Neighbours, class Take>
-  void at(uint64_t g, const Neighbours& nbs, Take&& take) {
-    for (size_t q = 0; q < cursor_.size(); ++q) {
+  template <class Ranges, class Neighbours>
+  void build(const Ranges& ranges, const Neighbours& nbs) {
+    words_ = (nbs.size() + 63) / 64;
+    uint64_t points = 0;
+    for (const auto& r : ranges) points += r.count;
+    bits_.assign(points * words_, 0);
+    for (size_t q = 0; q < nbs.size(); ++q) {
       const auto& ids = nbs[q]->overlap_ids;
-      size_t& cur = cursor_[q];
-      while (cur < ids.size() && ids[cur] < g) ++cur;
-      if (cur < ids.size() && ids[cur] == g) take(q);
+      auto it = ids.begin();
+      uint64_t first = 0;  // the patch's index of the range's first point
+      for (const auto& r : ranges) {
+        it = std::lower_bound(it, ids.end(), r.begin);
+        const uint64_t end = r.begin + r.count;
+        for (; it != ids.end() && *it < end; ++it)
+          bits_[(first + (*it - r.begin)) * words_ + q / 64] |= uint64_t(1) << (q % 64);
+        first += r.count;
+      }
     }
+  }
+  // Calls take(q) for every neighbour q whose overlap holds the patch's k-th point.
+  template <class Take>
+  void at(size_t k, Take&& take) const {
+    for (size_t w = 0; w < words_; ++w)
+      for (uint64_t b = bits_[k * words_ + w]; b != 0; b &= b - 1)
+        take(w * 64 + size_t(std::countr_zero(b)));
   }
 
  private:
-  std::vector<size_t> cursor_;
+  size_t words_ = 0;
+  std::vector<uint64_t> bits_;
 };
 
 // The patches that ask for a patch's surfaces, ascending: the patch and its neighbours (the
-// `uses` of a NextUseCache entry).
-inline std::vector<uint32_t> patch_and_neighbours(uint32_t id,
-                                                  const std::vector<uint32_t>& neighbours) {
-  std::vector<uint32_t> a;
+// `uses` of a NextUseCache entry), into `a` (whose capacity is reused).
+inline void patch_and_neighbours(uint32_t id, const std::vector<uint32_t>& neighbours,
+                                 std::vector<uint32_t>& a) {
   a.reserve(neighbours.size() + 1);
-  a = neighbours;
+  a.assign(neighbours.begin(), neighbours.end());
   a.insert(std::lower_bound(a.begin(), a.end(), id), id);
-  return a;
 }
+
+// A free list of objects whose vectors keep their capacity from one use to the next (at most
+// `keep` are held): take() gives a held one (as it was given back) or a new one.
+template <class T>
+class Recycler {
+ public:
+  explicit Recycler(size_t keep) : keep_(keep) {}
+  T take() {
+    std::lock_guard lock(mutex_);
+    if (free_.empty()) return T{};
+    T v = std::move(free_.back());
+    free_.pop_back();
+    return v;
+  }
+  void give(T&& v) {
+    std::lock_guard lock(mutex_);
+    if (free_.size() < keep_) free_.push_back(std::move(v));
+  }
+
+ private:
+  size_t keep_;
+  std::mutex mutex_;
+  std::vector<T> free_;
+};
 
 // A bounded cache of shared values keyed by patch id that evicts by next use (Belady's rule)
 // rather than by last use. Patches ask for values in ascending id order, a few in flight at

@@ -145,7 +145,7 @@ class Job {
                                        SpectrumProfile* profile) const {
     thread_local spectral::Spectrum spectrum, smooth;
     auto s = std::make_shared<Surfaces>();
-    s->asked_by = pipeline::detail::patch_and_neighbours(r.id, r.neighbours);
+    pipeline::detail::patch_and_neighbours(r.id, r.neighbours, s->asked_by);
     spectral::FftEngine::instance().forward(r.grid, spectrum, params_.boundary);
     smooth = spectrum;
     geometry_chain_.apply(smooth, smooth.du, smooth.dv, r.spacing);
@@ -463,19 +463,19 @@ JobResampleStats resample_job(const std::string& job_dir, const std::string& out
         if (!options.measure) return m;
         // Every interior point against the blended band-limited surface: the covering patches
         // are the neighbours whose (ascending) overlap ids hold the point.
-        pipeline::detail::CoveringWalk covering(nbs);
+        pipeline::detail::CoverMasks covering;
+        covering.build(r.interior_ranges, nbs);
         std::vector<const blend::PatchSurface*> others;
-        size_t k = 0;
-        for (const auto& range : r.interior_ranges)
-          for (uint64_t g = range.begin; g < range.begin + range.count; ++g, ++k) {
-            others.clear();
-            covering.at(g, nbs, [&](size_t q) { others.push_back(&nbs[q]->filtered); });
-            const Eigen::Vector3d x = pos(s.seen[k]);
-            const blend::BlendedPoint b = blend::blend_point(x, home->filtered, others, blend);
-            const double d = std::abs((x - b.position).dot(b.normal));
-            m->se += d * d;
-            m->max = std::max(m->max, d);
-          }
+        const uint64_t interior = r.interior_count();
+        for (size_t k = 0; k < interior; ++k) {
+          others.clear();
+          covering.at(k, [&](size_t q) { others.push_back(&nbs[q]->filtered); });
+          const Eigen::Vector3d x = pos(s.seen[k]);
+          const blend::BlendedPoint b = blend::blend_point(x, home->filtered, others, blend);
+          const double d = std::abs((x - b.position).dot(b.normal));
+          m->se += d * d;
+          m->max = std::max(m->max, d);
+        }
         m->measure = std::chrono::duration<double>(Clock::now() - tc).count();
         return m;
       },

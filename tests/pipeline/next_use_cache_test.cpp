@@ -1,13 +1,16 @@
 // The filter's and the job resampler's surface cache (pipeline/engine_internal.hpp): what it
 // returns is what make() made for that key; evicting by next use makes each value once where a
 // cache of the same size evicting by last use makes many again; a value being made is waited
-// for, not made twice; a failed make reaches every waiter and can be retried.
+// for, not made twice; a failed make reaches every waiter and can be retried. And the masks of
+// the neighbours covering each interior point.
 #include <gtest/gtest.h>
 
 #include <algorithm>
 #include <atomic>
 #include <chrono>
 #include <list>
+#include <memory>
+#include <random>
 #include <stdexcept>
 #include <thread>
 #include <unordered_map>
@@ -168,4 +171,44 @@ TEST(NextUseCache, AFailedMakeReachesTheWaiterAndCanBeRetried) {
       },
       asked_by, one_unit);
   EXPECT_EQ(v->key, 3u);
+}
+
+// The covering neighbours of every interior point, from the masks, are exactly the neighbours
+// whose overlap ids hold the point's store index, in ascending neighbour order: for ranges
+// with gaps, ids inside and outside the ranges, and more than 64 neighbours (two mask words).
+TEST(CoverMasks, GiveEveryNeighbourWhoseOverlapHoldsThePoint) {
+  struct Neighbour {
+    std::vector<uint64_t> overlap_ids;
+  };
+  struct Range {
+    uint64_t begin;
+    uint32_t count;
+  };
+  std::mt19937_64 rng(11);
+  for (size_t n_neighbours : {0, 1, 7, 64, 65, 130}) {
+    const std::vector<Range> ranges = {{100, 40}, {150, 1}, {400, 300}, {2000, 25}};
+    std::vector<std::unique_ptr<Neighbour>> nbs;
+    for (size_t q = 0; q < n_neighbours; ++q) {
+      auto nb = std::make_unique<Neighbour>();
+      for (uint64_t id = 0; id < 2100; ++id)
+        if (rng() % 5 == 0) nb->overlap_ids.push_back(id);
+      nbs.push_back(std::move(nb));
+    }
+    specstream::pipeline::detail::CoverMasks masks;
+    masks.build(ranges, nbs);
+    size_t k = 0, held = 0;
+    for (const Range& r : ranges)
+      for (uint64_t g = r.begin; g < r.begin + r.count; ++g, ++k) {
+        std::vector<size_t> expected, got;
+        for (size_t q = 0; q < nbs.size(); ++q)
+          if (std::binary_search(nbs[q]->overlap_ids.begin(), nbs[q]->overlap_ids.end(), g))
+            expected.push_back(q);
+        masks.at(k, [&](size_t q) { got.push_back(q); });
+        ASSERT_EQ(got, expected) << "point " << g << " with " << n_neighbours << " neighbours";
+        held += got.size();
+      }
+    if (n_neighbours > 0) {
+      EXPECT_GT(held, 0u);
+    }
+  }
 }
