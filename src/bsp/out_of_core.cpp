@@ -6,10 +6,12 @@
 // plus a selection among the points of the median's bin), the key itself does not. The same
 // holds for the tight boxes (min/max are exact), so the output is a function of the input.
 //
-// Temporary partition files hold raw 56-byte records (Point + original index) in input order:
-// a partitioning pass reads its node sequentially and appends to two files, so a child file is
-// again in ascending index order, and the block emitted from it does not depend on which path
-// (streamed or in core) produced it: a block is sorted by index before its in-core BSP anyway.
+// Temporary partition files hold compact records (partition_record.hpp: the point as the
+// input store keeps it, 32 or 40 bytes, and its index) in input order; in core a record is the
+// decoded point and its index (56 bytes). The distribution pass appends every point to its
+// terminal's file in input order, and the block emitted from a file does not depend on which
+// path (streamed or in core) produced it: a block is sorted by index before its in-core BSP
+// anyway.
 #include "specstream/bsp/out_of_core.hpp"
 
 #include <fcntl.h>
@@ -28,12 +30,14 @@
 #include <chrono>
 #include <cmath>
 #include <cstddef>
+#include <cstring>
 #include <filesystem>
 #include <limits>
 #include <memory>
 #include <span>
 #include <type_traits>
 
+#include "partition_record.hpp"
 #include "specstream/bsp/bsp_tree.hpp"
 #include "specstream/core/blob.hpp"
 #include "specstream/core/checksum.hpp"
@@ -50,6 +54,8 @@ struct Rec {
   uint64_t idx;  // index of the point in the input store: the tie-breaker of every split
 };
 static_assert(sizeof(Rec) == 56, "temporary record layout");
+static_assert(detail::kPartitionRecordMaxBytes <= sizeof(Point),
+              "the distribution encodes its points into partition records in place");
 static_assert(std::is_trivially_copyable_v<Rec>, "records are read and written as bytes");
 
 struct Key {
@@ -154,7 +160,7 @@ Budget plan_budget(const store::StoreReader& in, const BlockParams& p, uint64_t 
   Budget b;
   const uint64_t bpp = store::raw_bytes_per_point(in.attributes());
   // One worker decodes a chunk (points + raw bytes) and holds a distribution batch slot
-  // (points + bucket ids).
+  // (points, encoded in place into partition records, + bucket ids).
   const uint64_t per_worker_input =
       uint64_t(in.chunk_points()) * (2 * sizeof(Point) + bpp + 4) + (64 << 10);
   // Per worker: the chunk buffers, a block ordering's scratch, one node's split accumulators.
@@ -250,15 +256,15 @@ bool hash_prefix(const std::string& path, uint64_t size, fileio::StreamingHash& 
   return true;
 }
 
-// Appends records to a temporary partition file through a bounded buffer (plain write(2)),
-// keeping the xxHash64 of everything in the file. A resumed writer continues a file that a
-// killed process left: cut back to the length its checkpoint recorded (the caller has checked
-// that prefix against the recorded hash, which it passes in).
+// Appends partition records (`record` bytes each) to a temporary partition file through a
+// bounded buffer (plain write(2)), keeping the xxHash64 of everything in the file. A resumed writer
+// continues a file that a killed process left: cut back to the length its checkpoint recorded (the
+// caller has checked that prefix against the recorded hash, which it passes in).
 class RecWriter {
  public:
-  RecWriter(std::string path, Rec* buffer, size_t capacity, uint64_t keep_bytes = 0,
-            const fileio::StreamingHash* prefix_hash = nullptr)
-      : path_(std::move(path)), buf_(buffer), cap_(capacity) {
+  RecWriter(std::string path, std::byte* buffer, size_t capacity_records, size_t record,
+            uint64_t keep_bytes = 0, const fileio::StreamingHash* prefix_hash = nullptr)
+      : path_(std::move(path)), buf_(buffer), cap_(capacity_records * record), rec_(record) {
     const int trunc = keep_bytes == 0 ? O_TRUNC : 0;
     fd_ = fileio::open_for_write(path_, trunc, 0600);
     // The file's name must be durable before a journaled unit names it (an fsync of the file
@@ -281,8 +287,9 @@ class RecWriter {
   }
   RecWriter(const RecWriter&) = delete;
   RecWriter& operator=(const RecWriter&) = delete;
-  void push(const Rec& r) {
-    buf_[used_++] = r;
+  void push(const std::byte* r) {
+    std::memcpy(buf_ + used_, r, rec_);
+    used_ += rec_;
     if (used_ == cap_) flush();
   }
   // Everything pushed so far is written and (durable) fsynced.
@@ -302,15 +309,15 @@ class RecWriter {
  private:
   void flush() {
     if (used_ == 0) return;
-    fileio::write_all(fd_, buf_, used_ * sizeof(Rec), path_);
-    hash_.update(buf_, used_ * sizeof(Rec));
-    size_ += used_ * sizeof(Rec);
-    written_ += used_ * sizeof(Rec);
+    fileio::write_all(fd_, buf_, used_, path_);
+    hash_.update(buf_, used_);
+    size_ += used_;
+    written_ += used_;
     used_ = 0;
   }
   std::string path_;
-  Rec* buf_;
-  size_t cap_, used_ = 0;
+  std::byte* buf_;
+  size_t cap_, rec_, used_ = 0;  // (bytes)
   int fd_ = -1;
   uint64_t size_ = 0, written_ = 0;
   fileio::StreamingHash hash_;
@@ -399,6 +406,7 @@ class Builder {
   Builder(const store::StoreReader& in, const std::string& output, const BlockParams& params,
           const Budget& budget, const std::string& temp_dir, const ResumeOptions& ro)
       : in_(in),
+        codec_(in),
         output_(output),
         params_(params),
         budget_(budget),
@@ -657,7 +665,7 @@ class Builder {
       b.bytes = r.u64();
       b.hash = r.u64();
       if (b.node >= nopen || open[b.node].child[0] >= 0 ||
-          b.bytes > open[b.node].count * sizeof(Rec))
+          b.bytes > open[b.node].count * codec_.bytes())
         throw FormatError(what + ": bad partition entry");
     }
     const uint64_t dist_group = r.u64(), dist_chunk = r.u64();
@@ -803,16 +811,57 @@ class Builder {
     return c < in_.chunk_count() ? in_.chunk_info(c).first_point : in_.count();
   }
 
-  // The frontier node a point belongs to: down the splits made so far.
-  uint32_t descend(const Point& p, uint64_t idx) const {
-    // (Which side a point falls on is a coin toss per level: the comparison is made without
-    // branches, which the branch predictor would get wrong half the time.)
-    uint32_t o = 0;
-    while (open_[o].child[0] >= 0) {
+  // The splits made so far, packed for descend_all (rebuilt before every pass).
+  struct DescentNode {
+    Key split;
+    int32_t child[2];
+    int32_t axis;
+  };
+  void refresh_descent() {
+    descent_.resize(open_.size());
+    for (size_t o = 0; o < open_.size(); ++o) {
       const OpenNode& d = open_[o];
-      o = uint32_t(d.child[size_t(after(d.split, Key{p.p[d.axis], idx}))]);
+      descent_[o] = DescentNode{d.split, {d.child[0], d.child[1]}, d.axis};
     }
-    return o;
+  }
+
+  // The frontier node of each point p[i] (index first + i): down the splits made so far.
+  // Points go down in groups of kLanes, a level at a time for the whole group: one point's
+  // path is a chain of dependent loads and compares, and a dozen independent chains keep the
+  // core busy where one left it waiting (it was most of a distribution pass's CPU time).
+  // (Which side a point falls on is a coin toss per level: the comparison is made without
+  // branches, which the branch predictor would get wrong half the time.)
+  void descend_all(const Point* p, size_t m, uint64_t first, uint32_t* out) const {
+    constexpr size_t kLanes = 16;
+    const DescentNode* nodes = descent_.data();
+    for (size_t i0 = 0; i0 < m; i0 += kLanes) {
+      const size_t lanes = std::min(kLanes, m - i0);
+      uint32_t o[kLanes] = {};
+      for (bool moved = true; moved;) {
+        moved = false;
+        for (size_t j = 0; j < lanes; ++j) {
+          const DescentNode& d = nodes[o[j]];
+          if (d.child[0] < 0) continue;
+          const Key key{p[i0 + j].p[d.axis], first + i0 + j};
+          o[j] = uint32_t(d.child[size_t(after(d.split, key))]);
+          moved = true;
+        }
+      }
+      std::memcpy(out + i0, o, lanes * sizeof(uint32_t));
+    }
+  }
+
+  // chunk_pass with each point's frontier node: fn(points, n, first_index, nodes).
+  template <class Fn>
+  void node_pass(Fn&& fn) {
+    refresh_descent();
+    tbb::enumerable_thread_specific<std::vector<uint32_t>> bufs;
+    chunk_pass([&](const Point* p, size_t m, uint64_t first) {
+      std::vector<uint32_t>& nodes = bufs.local();
+      nodes.resize(m);
+      descend_all(p, m, first, nodes.data());
+      fn(p, m, first, static_cast<const uint32_t*>(nodes.data()));
+    });
   }
 
   // The group's slot of each open node (-1: not in the group).
@@ -836,10 +885,10 @@ class Builder {
       }
       return v;
     });
-    chunk_pass([&](const Point* p, size_t m, uint64_t first) {
+    node_pass([&](const Point* p, size_t m, uint64_t, const uint32_t* nodes) {
       auto& v = accs.local();
       for (size_t i = 0; i < m; ++i) {
-        const uint32_t o = descend(p[i], first + i);
+        const uint32_t o = nodes[i];
         const int32_t s = slot_[o];
         if (s >= 0) v[size_t(s)].add(p[i].p[open_[o].axis]);
       }
@@ -901,11 +950,11 @@ class Builder {
       }
       return a;
     });
-    chunk_pass([&](const Point* p, size_t m, uint64_t first) {
+    node_pass([&](const Point* p, size_t m, uint64_t first, const uint32_t* nodes) {
       Acc& a = accs.local();
       for (size_t i = 0; i < m; ++i) {
         const uint64_t idx = first + i;
-        const uint32_t o = descend(p[i], idx);
+        const uint32_t o = nodes[i];
         const int32_t s = slot_[o];
         if (s < 0) continue;
         const Key key{p[i].p[open_[o].axis], idx};
@@ -1049,11 +1098,11 @@ class Builder {
         }
       return a;
     });
-    chunk_pass([&](const Point* p, size_t m, uint64_t first) {
+    node_pass([&](const Point* p, size_t m, uint64_t first, const uint32_t* nodes) {
       SplitAcc& a = accs.local();
       for (size_t i = 0; i < m; ++i) {
         const uint64_t idx = first + i;
-        const uint32_t o = descend(p[i], idx);
+        const uint32_t o = nodes[i];
         const int32_t s = slot_[o];
         if (s < 0) continue;
         const Key key{p[i].p[open_[o].axis], idx};
@@ -1245,15 +1294,16 @@ class Builder {
                                               std::vector<std::vector<Point>>(batch)};
     std::vector<std::vector<uint32_t>> where[2] = {std::vector<std::vector<uint32_t>>(batch),
                                                    std::vector<std::vector<uint32_t>>(batch)};
-    const size_t cap = std::max<size_t>(64, budget_.io_bytes / G / sizeof(Rec));
-    std::vector<Rec> buffers(G * cap);
+    const size_t R = codec_.bytes();
+    const size_t cap = std::max<size_t>(64, budget_.io_bytes / G / R);
+    std::vector<std::byte> buffers(G * cap * R);
     std::vector<std::unique_ptr<RecWriter>> w(G);
     std::vector<int32_t> slot(open_.size(), -1);
     for (size_t s = 0; s < G; ++s) {
       const Bucket& b = buckets_[first + s];
       slot[b.node] = int32_t(s);
       const bool cont = units && from > 0;
-      w[s] = std::make_unique<RecWriter>(bucket_path(b.node), buffers.data() + s * cap, cap,
+      w[s] = std::make_unique<RecWriter>(bucket_path(b.node), buffers.data() + s * cap * R, cap, R,
                                          cont ? b.bytes : 0, cont ? &group_hash_[s] : nullptr);
     }
     auto record = [&] {
@@ -1262,6 +1312,7 @@ class Builder {
         buckets_[first + s].hash = w[s]->digest();
       }
     };
+    refresh_descent();
     const uint64_t chunks = in_.chunk_count();
     // A checkpoint fsyncs all G files: with many, the unit grows so that the fsyncs stay
     // a small cost per point.
@@ -1274,9 +1325,19 @@ class Builder {
         in_.decode_chunk(c0 + k, pts[set][k]);
         stats_bytes_read_.fetch_add(in_.chunk_info(c0 + k).compressed_size);
         const uint64_t first_point = in_.chunk_info(c0 + k).first_point;
-        where[set][k].resize(pts[set][k].size());
-        for (size_t i = 0; i < pts[set][k].size(); ++i)
-          where[set][k][i] = descend(pts[set][k][i], first_point + i);
+        const uint64_t chunk = codec_.chunk_of(first_point);
+        std::vector<Point>& P = pts[set][k];
+        std::vector<uint32_t>& W = where[set][k];
+        W.resize(P.size());
+        descend_all(P.data(), P.size(), first_point, W.data());
+        // Each point becomes its partition record in place, front to back: record i (R <= 48
+        // bytes at R i) only covers points up to i, which are read by then.
+        std::byte* out = reinterpret_cast<std::byte*>(P.data());
+        for (size_t i = 0; i < P.size(); ++i)
+          if (slot[W[i]] >= 0) {
+            const Point q = P[i];
+            codec_.encode(q, first_point + i, chunk, out + i * R);
+          }
       });
     };
     if (from < chunks) arena_.execute([&] { decode(from, 0); });
@@ -1290,12 +1351,11 @@ class Builder {
         arena_.execute([&] { ahead.run([&, next, other] { decode(next, other); }); });
       try {
         for (size_t k = 0; k < m; ++k) {
-          const uint64_t first_point = in_.chunk_info(c0 + k).first_point;
-          const std::vector<Point>& P = pts[cur][k];
           const std::vector<uint32_t>& W = where[cur][k];
-          for (size_t i = 0; i < P.size(); ++i) {
+          const std::byte* r = reinterpret_cast<const std::byte*>(pts[cur][k].data());
+          for (size_t i = 0; i < W.size(); ++i) {
             const int32_t s = slot[W[i]];
-            if (s >= 0) w[size_t(s)]->push(Rec{P[i], first_point + i});
+            if (s >= 0) w[size_t(s)]->push(r + i * R);
           }
         }
       } catch (...) {
@@ -1430,7 +1490,12 @@ class Builder {
     if (bi == buckets_.size()) throw Error("internal: terminal without a partition file");
     const std::string path = bucket_path(t.open);
     for (int attempt = 0;; ++attempt) {
-      const uint64_t bytes = d.count * sizeof(Rec);
+      // The file is read into the tail of the records' area and decoded forward from there
+      // (decode_in_place): the 56-byte records it becomes never overtake the compact ones
+      // still to be read.
+      const uint64_t bytes = d.count * codec_.bytes();
+      std::byte* const tail =
+          reinterpret_cast<std::byte*>(core_.data()) + (d.count * sizeof(Rec) - bytes);
       bool ok = false;
       std::error_code ec;
       if (buckets_[bi].bytes == bytes && std::filesystem::file_size(path, ec) == bytes && !ec) {
@@ -1440,7 +1505,7 @@ class Builder {
           // In pieces on every worker: copying hundreds of MiB out of the page cache (and
           // faulting the core area in) on one thread left the other cores idle.
           constexpr uint64_t kPiece = 8ull << 20;
-          auto* dst = reinterpret_cast<char*>(core_.data());
+          std::byte* const dst = tail;
           arena_.execute([&] {
             tbb::parallel_for(uint64_t(0), (bytes + kPiece - 1) / kPiece, [&](uint64_t k) {
               const uint64_t off = k * kPiece;
@@ -1454,9 +1519,12 @@ class Builder {
         fileio::close_fd(fd);
         stats_points_read_ += d.count;
         stats.bytes_read += bytes;
-        ok = !journaled_ || xxh64(core_.data(), bytes, 0) == buckets_[bi].hash;
+        ok = !journaled_ || xxh64(tail, bytes, 0) == buckets_[bi].hash;
       }
-      if (ok) return;
+      if (ok) {
+        decode_in_place(tail, d.count);
+        return;
+      }
       if (attempt > 0) throw Error(path + ": partition file written again is still unreadable");
       if (ro_.journal)
         ro_.journal->note("bsp: partition file " + path +
@@ -1465,6 +1533,43 @@ class Builder {
       // may differ, so its new hash is taken as it is).
       distribute_pass(bi, 1, 0, false);
       ++rewritten_buckets_;
+    }
+  }
+
+  // Decodes the n compact records at `src` (the tail of the core area) into the core area's
+  // first n records. Record i's 56 bytes end at or before the start of compact record j's as
+  // long as 56 (i + 1) <= tail offset + R j, so the records are decoded in waves: each wave
+  // (in parallel) takes every record whose destination lies below the first compact record
+  // not yet decoded. A wave takes (56 - R) / 56 of what is left (some 10-20 waves for
+  // millions of records, the last few thousand one by one).
+  void decode_in_place(const std::byte* src, uint64_t n) {
+    const uint64_t R = codec_.bytes();
+    const uint64_t T = n * (sizeof(Rec) - R);  // the tail's offset in the area
+    Rec* dst = core_.data();
+    auto decode_one = [&](uint64_t i) {
+      std::byte one[detail::kPartitionRecordMaxBytes];
+      std::memcpy(one, src + i * R, R);  // (the last record's destination overlaps it)
+      Rec r;
+      codec_.decode(one, r.pt, r.idx);
+      std::memcpy(static_cast<void*>(dst + i), &r, sizeof(Rec));
+    };
+    uint64_t done = 0;
+    while (done < n) {
+      uint64_t end = std::min<uint64_t>(n, (T + R * done) / sizeof(Rec));
+      if (end <= done) {
+        decode_one(done++);
+        continue;
+      }
+      if (end - done < (1u << 14)) {
+        for (uint64_t i = done; i < end; ++i) decode_one(i);
+      } else {
+        arena_.execute([&] {
+          tbb::parallel_for(tbb::blocked_range<uint64_t>(done, end, 1u << 13), [&](const auto& r) {
+            for (uint64_t i = r.begin(); i != r.end(); ++i) decode_one(i);
+          });
+        });
+      }
+      done = end;
     }
   }
 
@@ -1680,6 +1785,7 @@ class Builder {
   }
 
   const store::StoreReader& in_;
+  const detail::PartitionCodec codec_;  // the partition files' records
   std::string output_;
   BlockParams params_;
   Budget budget_;
@@ -1690,6 +1796,7 @@ class Builder {
   std::unique_ptr<store::StoreWriter> out_;
   tbb::task_arena arena_;
   std::vector<OpenNode> open_;
+  std::vector<DescentNode> descent_;
   std::vector<int32_t> slot_;
   CoreArea core_;
   std::vector<BlockScratch> scratch_;

@@ -1188,12 +1188,12 @@ nlohmann::ordered_json job_json(const JobSpec& spec, const InputFingerprint& fp)
 }
 
 // Rough bytes each remaining phase leaves on disk per point (measured on generated scans:
-// stores ~13-20 B/point compressed, BSP partition files 56 B/point at the widest moment,
+// stores ~13-20 B/point compressed, BSP partition files 32-40 B/point at the widest moment,
 // patch records ~25 B/point, binary PLY with normals 36 B/point).
 uint64_t disk_estimate(uint64_t points, const Journal& j, bool file_input, bool output) {
   double per = 0;
   if (file_input && !j.phase_done("import")) per += 20;
-  if (!j.phase_done("bsp")) per += 20 + 56;
+  if (!j.phase_done("bsp")) per += 20 + 40;
   if (!j.phase_done("layout")) per += 20;
   if (!j.phase_done("records")) per += 30;
   if (output && !j.phase_done("filter")) per += 40;

@@ -1,3 +1,4 @@
 specstream_add_test(test_bsp SOURCES bsp_test.cpp LINK specstream_bsp)
 specstream_add_test(test_bsp_ooc SOURCES out_of_core_test.cpp LINK specstream_bsp specstream_store specstream_synth)
 specstream_add_test(test_bsp_ooc_resume SOURCES out_of_core_resume_test.cpp LINK specstream_bsp specstream_store specstream_synth)
+specstream_add_test(test_bsp_partition_record SOURCES partition_record_test.cpp LINK specstream_bsp specstream_store specstream_synth)

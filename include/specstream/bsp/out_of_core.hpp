@@ -97,7 +97,7 @@ uint64_t min_memory_bytes(const store::StoreReader& input, const BlockParams& pa
 // used (histograms, read/partition buffers, the in-core splits and block sort, the output
 // writer's batches); below min_memory_bytes it is an Error naming the minimum. `temp_dir`
 // holds the temporary partition files (in a private subdirectory, deleted at the end, also
-// on error); they need up to ~56 bytes per point of disk at once.
+// on error); they need up to 32-40 bytes per point of disk at once.
 BlockTree build_blocks(const store::StoreReader& input, const std::string& output_store,
                        const BlockParams& params, uint64_t memory_bytes,
                        const std::string& temp_dir, BuildStats* stats = nullptr);
