@@ -903,6 +903,12 @@ void write_all(int fd, const void* src, size_t n, const std::string& path) {
   if (pl) pl->done_write();
 }
 
+void start_writeback(int fd, uint64_t offset, uint64_t n) {
+  if (n == 0) return;
+  (void)::sync_file_range(fd, static_cast<off_t>(offset), static_cast<off_t>(n),
+                          SYNC_FILE_RANGE_WRITE);
+}
+
 void pwrite_all(int fd, const void* src, size_t n, uint64_t offset, const std::string& path) {
   std::optional<PowerOp> pl;
   if (power_armed()) [[unlikely]] pl.emplace().begin_write(fd, n, offset, path);
@@ -1178,6 +1184,7 @@ void AtomicFile::abandon() {
 void AtomicFile::flush() {
   if (buffered_ == 0) return;
   write_all(fd_, buffer_.data(), buffered_, temp_path_);
+  start_writeback(fd_, size_ - buffered_, buffered_);
   buffered_ = 0;
 }
 
@@ -1186,6 +1193,7 @@ void AtomicFile::write(const void* data, size_t n) {
   if (n >= buffer_.size()) {
     flush();
     write_all(fd_, p, n, temp_path_);
+    start_writeback(fd_, size_, n);
   } else {
     if (buffered_ + n > buffer_.size()) flush();
     std::memcpy(buffer_.data() + buffered_, p, n);

@@ -116,6 +116,12 @@ void write_all(int fd, const void* src, size_t n, const std::string& path);
 void pwrite_all(int fd, const void* src, size_t n, uint64_t offset, const std::string& path);
 void pread_all(int fd, void* dst, size_t n, uint64_t offset, const std::string& path);
 void fsync_fd(int fd, const std::string& path);
+// Asks the kernel to start writing bytes [offset, offset + n) of `fd` to disk now, without
+// waiting for it (sync_file_range(2) with SYNC_FILE_RANGE_WRITE). Only a hint: nothing becomes
+// durable by it (fsync_fd still does that), and errors are ignored. Writers that fsync at
+// every checkpoint call it after each write, so that the disk writes while the process
+// computes and the checkpoint's fsync finds little left to do.
+void start_writeback(int fd, uint64_t offset, uint64_t n);
 // ftruncate(2), retried on EINTR, fault-injectable as Op::Truncate.
 void truncate_fd(int fd, uint64_t size, const std::string& path);
 void fsync_dir(const std::string& dir);
