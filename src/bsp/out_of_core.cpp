@@ -1087,15 +1087,24 @@ class Builder {
     std::vector<Rec> mid_area(inside_total);
     std::unique_ptr<std::atomic<uint64_t>[]> mid_fill(new std::atomic<uint64_t>[G]);
     for (size_t s = 0; s < G; ++s) mid_fill[s].store(0, std::memory_order_relaxed);
+    // Histograms only for the children that will be split by streaming passes (their counts
+    // are known before the pass): the last streamed level's children are all terminal, and
+    // its pass then adds each point to no histogram instead of three.
+    std::vector<uint8_t> hist_of(2 * G, 0);
+    for (size_t s = 0; s < G; ++s) {
+      const uint64_t n = open_[group[s]].count, nl = n - n / 2;
+      hist_of[2 * s] = with_hists && !is_terminal(nl);
+      hist_of[2 * s + 1] = with_hists && !is_terminal(n - nl);
+    }
     tbb::enumerable_thread_specific<SplitAcc> accs([&] {
       SplitAcc a;
       a.side.resize(2 * G);
-      if (with_hists)
-        for (size_t s = 0; s < G; ++s) {
-          const Box3& box = open_[group[s]].box;
-          for (int side = 0; side < 2; ++side)
+      for (size_t s = 0; s < G; ++s) {
+        const Box3& box = open_[group[s]].box;
+        for (int side = 0; side < 2; ++side)
+          if (hist_of[2 * s + size_t(side)])
             for (int k = 0; k < 3; ++k) a.side[2 * s + side].h[k].reset(box.lo[k], box.hi[k]);
-        }
+      }
       return a;
     });
     node_pass([&](const Point* p, size_t m, uint64_t first, const uint32_t* nodes) {
@@ -1113,10 +1122,11 @@ class Builder {
           if (at < iv.inside) mid_area[mid_at[size_t(s)] + at] = Rec{p[i], idx};
           continue;
         }
-        SideAcc& sa = a.side[2 * size_t(s) + size_t(right)];
+        const size_t side = 2 * size_t(s) + size_t(right);
+        SideAcc& sa = a.side[side];
         ++sa.count;
         sa.box.add(p[i].p);
-        if (with_hists)
+        if (hist_of[side])
           for (int k = 0; k < 3; ++k) sa.h[k].add(p[i].p[k]);
       }
     });
@@ -1130,7 +1140,7 @@ class Builder {
           SideAcc& into = sides[side];
           into.count += from.count;
           into.box.add(from.box);
-          if (with_hists)
+          if (hist_of[2 * s + size_t(side)])
             for (int k = 0; k < 3; ++k) {
               if (first)
                 into.h[k] = std::move(from.h[k]);
@@ -1148,10 +1158,11 @@ class Builder {
       const uint64_t r = ranks[s] - ivs[s].below;
       std::nth_element(mid.begin(), mid.begin() + ptrdiff_t(r), mid.end(), by_key(axis));
       for (uint64_t i = 0; i < mid.size(); ++i) {
-        SideAcc& sa = sides[i <= r ? 0 : 1];
+        const int side = i <= r ? 0 : 1;
+        SideAcc& sa = sides[side];
         ++sa.count;
         sa.box.add(mid[i].pt.p);
-        if (with_hists)
+        if (hist_of[2 * s + size_t(side)])
           for (int k = 0; k < 3; ++k) sa.h[k].add(mid[i].pt.p[k]);
       }
       if (sides[0].count != nl || sides[1].count != n - nl)
@@ -1167,7 +1178,7 @@ class Builder {
         c.count = sides[side].count;
         c.axis = c.box.longest_axis();
         c.terminal = is_terminal(c.count);
-        if (with_hists && !c.terminal) {
+        if (hist_of[2 * s + size_t(side)] && !c.terminal) {
           c.hist = std::move(sides[side].h[c.axis]);
           c.has_hist = true;
         }
