@@ -96,9 +96,19 @@ BspTree build_bsp(std::span<const Point> points, const BspParams& params,
         Item* b = items.data() + node.begin;
         Item* e = items.data() + node.end;
         Item* mid = b + count / 2;
-        std::nth_element(b, mid, e, [axis](const Item& x, const Item& y) {
-          return x.p[axis] < y.p[axis] || (x.p[axis] == y.p[axis] && x.idx < y.idx);
-        });
+        // One comparator per axis: the coordinate's offset is then a constant (the same
+        // comparisons in the same order, so the same arrangement as with a runtime axis).
+        auto select = [&]<int A>() {
+          std::nth_element(b, mid, e, [](const Item& x, const Item& y) {
+            return x.p[A] < y.p[A] || (x.p[A] == y.p[A] && x.idx < y.idx);
+          });
+        };
+        if (axis == 0)
+          select.template operator()<0>();
+        else if (axis == 1)
+          select.template operator()<1>();
+        else
+          select.template operator()<2>();
         SplitResult& res = results[f];
         res.split = true;
         res.axis = axis;
