@@ -34,6 +34,7 @@
 #include <filesystem>
 #include <limits>
 #include <memory>
+#include <mutex>
 #include <span>
 #include <type_traits>
 
@@ -55,7 +56,7 @@ struct Rec {
 };
 static_assert(sizeof(Rec) == 56, "temporary record layout");
 static_assert(detail::kPartitionRecordMaxBytes <= sizeof(Point),
-              "the distribution encodes its points into partition records in place");
+              "a chunk's partition records take no more room than its points");
 static_assert(std::is_trivially_copyable_v<Rec>, "records are read and written as bytes");
 
 struct Key {
@@ -159,8 +160,8 @@ constexpr uint64_t kHistBytes = kBins * (sizeof(uint64_t) + 2 * sizeof(double));
 Budget plan_budget(const store::StoreReader& in, const BlockParams& p, uint64_t memory) {
   Budget b;
   const uint64_t bpp = store::raw_bytes_per_point(in.attributes());
-  // One worker decodes a chunk (points + raw bytes) and holds a distribution batch slot
-  // (points, encoded in place into partition records, + bucket ids).
+  // One worker decodes a chunk (points + raw bytes) and, in the distribution, holds its
+  // points' partition records grouped by file (at most a point's size each) and nodes.
   const uint64_t per_worker_input =
       uint64_t(in.chunk_points()) * (2 * sizeof(Point) + bpp + 4) + (64 << 10);
   // Per worker: the chunk buffers, a block ordering's scratch, one node's split accumulators.
@@ -287,10 +288,17 @@ class RecWriter {
   }
   RecWriter(const RecWriter&) = delete;
   RecWriter& operator=(const RecWriter&) = delete;
-  void push(const std::byte* r) {
-    std::memcpy(buf_ + used_, r, rec_);
-    used_ += rec_;
-    if (used_ == cap_) flush();
+  // Appends k records (k * record bytes from r).
+  void push(const std::byte* r, size_t k) {
+    size_t bytes = k * rec_;
+    while (bytes > 0) {
+      const size_t part = std::min(bytes, cap_ - used_);
+      std::memcpy(buf_ + used_, r, part);
+      used_ += part;
+      r += part;
+      bytes -= part;
+      if (used_ == cap_) flush();
+    }
   }
   // Everything pushed so far is written and (durable) fsynced.
   void sync(bool durable) {
@@ -1294,21 +1302,19 @@ class Builder {
   // holds the hashes of those prefixes) and every unit_points input points the files are
   // fsynced and the state journaled; without, the files are written anew (a damaged file
   // made again).
+  //
+  // The workers do everything for their chunks: decode, descend, encode the records grouped
+  // by file, and append each group to its file under the file's lock (the write's copy into
+  // the page cache then runs on every core; one thread appending all of them was the pass's
+  // limit). The chunks' groups reach a file in whichever order the workers finish; nothing
+  // depends on the order of the records in a file (a block is sorted by index before it is
+  // ordered), and a checkpoint is taken between batches, when every chunk before it is in.
   void distribute_pass(size_t first, size_t G, uint64_t from, bool units) {
-    const uint64_t workers = std::max<uint32_t>(1, budget_.workers);
-    // Two half batches (the decode buffers the budget holds for 2 * workers chunks): while
-    // this thread appends one to the partition files (serial: buffered writes, hashing), the
-    // arena decodes the next and finds its points' nodes. The appends keep their order, so
-    // the files are the same bytes as with one batch at a time.
-    const size_t batch = size_t(workers);
-    std::vector<std::vector<Point>> pts[2] = {std::vector<std::vector<Point>>(batch),
-                                              std::vector<std::vector<Point>>(batch)};
-    std::vector<std::vector<uint32_t>> where[2] = {std::vector<std::vector<uint32_t>>(batch),
-                                                   std::vector<std::vector<uint32_t>>(batch)};
     const size_t R = codec_.bytes();
     const size_t cap = std::max<size_t>(64, budget_.io_bytes / G / R);
     std::vector<std::byte> buffers(G * cap * R);
     std::vector<std::unique_ptr<RecWriter>> w(G);
+    std::unique_ptr<std::mutex[]> locks(new std::mutex[G]);
     std::vector<int32_t> slot(open_.size(), -1);
     for (size_t s = 0; s < G; ++s) {
       const Bucket& b = buckets_[first + s];
@@ -1330,61 +1336,58 @@ class Builder {
     const uint64_t unit = std::max<uint64_t>(1, ro_.unit_points) * std::max<uint64_t>(1, G / 8);
     uint64_t since = 0;
     stats_points_read_ += chunk_first(chunks) - chunk_first(from);
-    auto decode = [&](uint64_t c0, int set) {
-      const size_t m = size_t(std::min<uint64_t>(batch, chunks - c0));
-      tbb::parallel_for(size_t(0), m, [&](size_t k) {
-        in_.decode_chunk(c0 + k, pts[set][k]);
-        stats_bytes_read_.fetch_add(in_.chunk_info(c0 + k).compressed_size);
-        const uint64_t first_point = in_.chunk_info(c0 + k).first_point;
-        const uint64_t chunk = codec_.chunk_of(first_point);
-        std::vector<Point>& P = pts[set][k];
-        std::vector<uint32_t>& W = where[set][k];
-        W.resize(P.size());
-        descend_all(P.data(), P.size(), first_point, W.data());
-        // Each point becomes its partition record in place, front to back: record i (R <= 48
-        // bytes at R i) only covers points up to i, which are read by then.
-        std::byte* out = reinterpret_cast<std::byte*>(P.data());
-        for (size_t i = 0; i < P.size(); ++i)
-          if (slot[W[i]] >= 0) {
-            const Point q = P[i];
-            codec_.encode(q, first_point + i, chunk, out + i * R);
-          }
-      });
+    // Per worker: the decoded chunk (whose points are then encoded, grouped by file, into
+    // `grouped`: at most 40 of their 48 bytes), the points' nodes and the groups' starts.
+    struct Scratch {
+      std::vector<Point> pts;
+      std::vector<uint32_t> where, start, fill;
+      std::vector<std::byte> grouped;
     };
-    if (from < chunks) arena_.execute([&] { decode(from, 0); });
-    int cur = 0;
-    tbb::task_group ahead;
-    for (uint64_t c0 = from; c0 < chunks; c0 += batch) {
-      const size_t m = size_t(std::min<uint64_t>(batch, chunks - c0));
-      const uint64_t next = c0 + batch;
-      const int other = 1 - cur;
-      if (next < chunks)
-        arena_.execute([&] { ahead.run([&, next, other] { decode(next, other); }); });
-      try {
-        for (size_t k = 0; k < m; ++k) {
-          const std::vector<uint32_t>& W = where[cur][k];
-          const std::byte* r = reinterpret_cast<const std::byte*>(pts[cur][k].data());
-          for (size_t i = 0; i < W.size(); ++i) {
-            const int32_t s = slot[W[i]];
-            if (s >= 0) w[size_t(s)]->push(r + i * R);
-          }
+    tbb::enumerable_thread_specific<Scratch> scratch;
+    auto distribute_chunk = [&](uint64_t c) {
+      Scratch& sc = scratch.local();
+      in_.decode_chunk(c, sc.pts);
+      stats_bytes_read_.fetch_add(in_.chunk_info(c).compressed_size);
+      const uint64_t first_point = in_.chunk_info(c).first_point;
+      const uint64_t chunk = codec_.chunk_of(first_point);
+      const size_t m = sc.pts.size();
+      sc.where.resize(m);
+      descend_all(sc.pts.data(), m, first_point, sc.where.data());
+      sc.start.assign(G + 1, 0);
+      for (size_t i = 0; i < m; ++i)
+        if (const int32_t sl = slot[sc.where[i]]; sl >= 0) ++sc.start[size_t(sl) + 1];
+      for (size_t g = 0; g < G; ++g) sc.start[g + 1] += sc.start[g];
+      sc.fill.assign(sc.start.begin(), sc.start.end() - 1);
+      sc.grouped.resize(size_t(sc.start[G]) * R);
+      for (size_t i = 0; i < m; ++i)
+        if (const int32_t sl = slot[sc.where[i]]; sl >= 0)
+          codec_.encode(sc.pts[i], first_point + i, chunk,
+                        sc.grouped.data() + size_t(sc.fill[size_t(sl)]++) * R);
+      for (size_t g = 0; g < G; ++g)
+        if (const uint32_t k = sc.start[g + 1] - sc.start[g]; k > 0) {
+          const std::lock_guard<std::mutex> hold(locks[g]);
+          w[g]->push(sc.grouped.data() + size_t(sc.start[g]) * R, k);
         }
-      } catch (...) {
-        arena_.execute([&] { ahead.wait(); });
-        throw;
-      }
-      arena_.execute([&] { ahead.wait(); });  // (rethrows a decode's error)
-      cur = 1 - cur;
+    };
+    const uint64_t batch =
+        std::max<uint64_t>(8, 4 * uint64_t(std::max<uint32_t>(1, budget_.workers)));
+    for (uint64_t c0 = from; c0 < chunks; c0 += batch) {
+      const uint64_t c1 = std::min(chunks, c0 + batch);
+      arena_.execute([&] {
+        tbb::parallel_for(tbb::blocked_range<uint64_t>(c0, c1, 1), [&](const auto& r) {
+          for (uint64_t c = r.begin(); c != r.end(); ++c) distribute_chunk(c);
+        });
+      });
       if (!units) continue;
-      const uint64_t done = chunk_first(c0 + m) - chunk_first(c0);
+      const uint64_t done = chunk_first(c1) - chunk_first(c0);
       items_ += done;
       since += done;
       step();
       const bool stop = interrupted();
-      if (c0 + m < chunks && (since >= unit || stop)) {
+      if (c1 < chunks && (since >= unit || stop)) {
         for (auto& x : w) x->sync(journaled_);
         record();
-        dist_chunk_ = c0 + m;
+        dist_chunk_ = c1;
         checkpoint();
         since = 0;
         if (stop) poll();
