@@ -7,11 +7,11 @@
 // holds for the tight boxes (min/max are exact), so the output is a function of the input.
 //
 // Temporary partition files hold compact records (partition_record.hpp: the point as the
-// input store keeps it, 32 or 40 bytes, and its index) in input order; in core a record is the
-// decoded point and its index (56 bytes). The distribution pass appends every point to its
-// terminal's file in input order, and the block emitted from a file does not depend on which
-// path (streamed or in core) produced it: a block is sorted by index before its in-core BSP
-// anyway.
+// input store keeps it, 32 or 40 bytes, and its index); in core a record is the decoded point
+// and its index (56 bytes). The distribution pass appends every point to its terminal's file,
+// chunk by chunk in the order the workers finish them; the block emitted from a file does not
+// depend on that order, nor on which path (streamed or in core) produced it: a block is sorted
+// by index before its in-core BSP anyway.
 #include "specstream/bsp/out_of_core.hpp"
 
 #include <fcntl.h>
@@ -380,7 +380,7 @@ constexpr uint32_t kStateFormat = 1;
 // Partition files written by one distribution pass at most.
 constexpr size_t kMaxBuckets = 256;
 
-// A terminal node's partition file: its records in input order, `bytes` long, xxHash64 `hash`
+// A terminal node's partition file: its records, `bytes` long, xxHash64 `hash`
 // (of those bytes, as written).
 struct Bucket {
   uint32_t node = 0;  // in open_
@@ -1280,7 +1280,7 @@ class Builder {
 
   // ---- stage 2: the distribution ---------------------------------------------------------
   // Writes every point once, to the bucket file of its terminal node (in passes of at most
-  // kMaxBuckets files); within a bucket the records are in input order.
+  // kMaxBuckets files).
   void distribute_stage() {
     while (dist_group_ < buckets_.size()) {
       const size_t G = std::min(kMaxBuckets, buckets_.size() - dist_group_);
