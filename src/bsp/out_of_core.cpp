@@ -835,8 +835,8 @@ class Builder {
 
   // The frontier node of each point p[i] (index first + i): down the splits made so far.
   // Points go down in groups of kLanes, a level at a time for the whole group: one point's
-  // path is a chain of dependent loads and compares, and a dozen independent chains keep the
-  // core busy where one left it waiting (it was most of a distribution pass's CPU time).
+  // path is a chain of dependent loads and compares, and sixteen independent chains keep the
+  // core busy where one left it waiting (it was 85 % of the distribution's per-chunk loop).
   // (Which side a point falls on is a coin toss per level: the comparison is made without
   // branches, which the branch predictor would get wrong half the time.)
   void descend_all(const Point* p, size_t m, uint64_t first, uint32_t* out) const {
