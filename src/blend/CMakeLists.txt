@@ -1,1 +1,1 @@
-specstream_add_module(blend SOURCES blend.cpp DEPENDS core geom sda)
+specstream_add_module(blend SOURCES blend.cpp stencil.cpp DEPENDS core geom sda)

@@ -1,5 +1,7 @@
 #include "specstream/blend/blend.hpp"
 
+#include "stencil.hpp"
+
 #include <algorithm>
 #include <cmath>
 #include <limits>
@@ -47,52 +49,6 @@ inline Contribution evaluate(const PatchSurface& s, const Eigen::Vector3d& q) {
   c.position = s.frame.to_world(uvh.x(), uvh.y(), h);
   c.normal = s.frame.normal_to_world(dhdu, dhdv);
   return c;
-}
-
-// One patch's surface point and weight only (no slopes, no normal): what the refit's stencil
-// needs, at the cost of a third of evaluate's. The position is computed exactly as evaluate
-// computes it.
-struct PositionContribution {
-  Eigen::Vector3d position;
-  double weight;
-};
-
-inline PositionContribution evaluate_position(const PatchSurface& s, const Eigen::Vector3d& q) {
-  const Eigen::Vector3d uvh = s.frame.to_local(q);
-  PositionContribution c;
-  c.weight = s.extended.contains(uvh.x(), uvh.y())
-                 ? std::max(0.0, s.weight.sample(uvh.x(), uvh.y()))
-                 : 0.0;
-  if (c.weight > 0)
-    c.position = s.frame.to_world(uvh.x(), uvh.y(), s.height.sample(uvh.x(), uvh.y()));
-  return c;
-}
-
-// Blended positions at the four home parameters (u +- d, v) and (u, v +- d) (no normals): the
-// tangent-plane refit's stencil. Each sample blends exactly as a lone evaluation would (same
-// operations, same order), but the other patches are visited once for all four: a patch's
-// frame and grids are read once, and patches that hold none of the four are passed over.
-void blended_stencil(const PatchSurface& home, std::span<const PatchSurface* const> others,
-                     double u, double v, double d, Eigen::Vector3d out[4]) {
-  const double su[4] = {u + d, u - d, u, u};
-  const double sv[4] = {v, v, v + d, v - d};
-  Eigen::Vector3d q[4], sum[4];
-  double wsum[4];
-  for (int s = 0; s < 4; ++s) {
-    const double h = home.height.sample(su[s], sv[s]);
-    q[s] = home.frame.to_world(su[s], sv[s], h);
-    const double w_home = std::max(1e-6, home.weight.sample(su[s], sv[s]));
-    sum[s] = w_home * q[s];
-    wsum[s] = w_home;
-  }
-  for (const PatchSurface* o : others)
-    for (int s = 0; s < 4; ++s) {
-      PositionContribution c = evaluate_position(*o, q[s]);
-      if (c.weight <= 0) continue;
-      sum[s] += c.weight * c.position;
-      wsum[s] += c.weight;
-    }
-  for (int s = 0; s < 4; ++s) out[s] = sum[s] / wsum[s];
 }
 
 }  // namespace
@@ -220,7 +176,7 @@ BlendedPoint blend_point(const Eigen::Vector3d& x, const PatchSurface& home,
     // central differences.
     const double d = std::max(home.spacing, 1e-12);
     Eigen::Vector3d p[4];  // at (u + d, v), (u - d, v), (u, v + d), (u, v - d)
-    blended_stencil(home, others, u, v, d, p);
+    detail::blended_stencil(home, others, u, v, d, p);
     Eigen::Vector3d n = (p[0] - p[1]).cross(p[2] - p[3]);
     if (n.squaredNorm() > 0) {
       n.normalize();

@@ -1,0 +1,1 @@
+specstream_add_test(test_blend_stencil SOURCES stencil_test.cpp LINK specstream_blend)
