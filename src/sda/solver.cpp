@@ -94,20 +94,39 @@ void SdaSolver::fit(std::span<const Eigen::Vector3d> uvh, HeightGrid& grid) {
     C.w.assign(size_t(C.nu) * C.nv, 0.0);
     C.wh.assign(size_t(C.nu) * C.nv, 0.0);
     for (int J = 0; J < C.nv; ++J) {
+      const bool rows_inside = J >= 1 && 2 * J + 2 < F.nv;
       for (int I = 0; I < C.nu; ++I) {
         double w = 0, wh = 0;
-        for (int b = 0; b < 4; ++b) {
-          const int j = 2 * J - 1 + b;
-          if (j < 0 || j >= F.nv) continue;
-          for (int a = 0; a < 4; ++a) {
-            const int i = 2 * I - 1 + a;
-            if (i < 0 || i >= F.nu) continue;
-            const size_t k = size_t(j) * F.nu + i;
-            const double fw = std::min(F.w[k], 1.0);
-            if (fw <= 0) continue;
-            const double t = kPullTap[a] * kPullTap[b] * fw;
-            w += t;
-            wh += t * F.wh[k];
+        if (rows_inside && I >= 1 && 2 * I + 2 < F.nu) {
+          // Every tap is a node, and no tap needs the hole test: a hole (w == 0, wh == 0)
+          // adds +0 to both sums, which leaves them unchanged (neither can be -0, as both
+          // start at +0), so this is the loop below without its branches, and the same bits.
+          // (The hole test's mispredictions were most of the pull's time.)
+          const double* fw0 = F.w.data() + size_t(2 * J - 1) * F.nu + (2 * I - 1);
+          const double* fh0 = F.wh.data() + size_t(2 * J - 1) * F.nu + (2 * I - 1);
+          for (int b = 0; b < 4; ++b) {
+            const double* fw = fw0 + size_t(b) * F.nu;
+            const double* fh = fh0 + size_t(b) * F.nu;
+            for (int a = 0; a < 4; ++a) {
+              const double t = kPullTap[a] * kPullTap[b] * std::min(fw[a], 1.0);
+              w += t;
+              wh += t * fh[a];
+            }
+          }
+        } else {
+          for (int b = 0; b < 4; ++b) {
+            const int j = 2 * J - 1 + b;
+            if (j < 0 || j >= F.nv) continue;
+            for (int a = 0; a < 4; ++a) {
+              const int i = 2 * I - 1 + a;
+              if (i < 0 || i >= F.nu) continue;
+              const size_t k = size_t(j) * F.nu + i;
+              const double fw = std::min(F.w[k], 1.0);
+              if (fw <= 0) continue;
+              const double t = kPullTap[a] * kPullTap[b] * fw;
+              w += t;
+              wh += t * F.wh[k];
+            }
           }
         }
         C.w[size_t(J) * C.nu + I] = w;
