@@ -89,15 +89,58 @@ void BlendWeightBuilder::build(std::span<const Eigen::Vector2d> interior_uv,
   // run tap by tap over whole rows (no bounds test inside, so they vectorise across cells).
   tmp_.resize(mask_.size());
   acc_.resize(size_t(nu));
+  // The row pass filters a 0/1 mask, so a cell whose whole window is 0 sums to +0 and one
+  // whose whole (unclipped) window is 1 sums to the kernel's taps in order, `full`: only the
+  // cells near the region's edges, and those whose window the row's ends clip, are summed.
+  // (Adding a zero tap leaves a sum unchanged, as no sum here can be -0: the same bits as
+  // summing every tap of every cell.)
+  double full = 0;
+  for (const float k : kernel_u_) full += k * 1.f;
+  ones_.resize(size_t(nu) + 1);
+  partial_.resize(size_t(nu));
   for (int j = 0; j < nv; ++j) {
-    std::fill(acc_.begin(), acc_.end(), 0.0);
     const float* row = mask_.data() + size_t(j) * nu;
-    for (int t = -ku; t <= ku; ++t) {
-      const float k = kernel_u_[t + ku];
-      const int lo = std::max(0, -t), hi = std::min(nu, nu - t);
-      for (int i = lo; i < hi; ++i) acc_[i] += k * row[i + t];
+    float* out = tmp_.data() + size_t(j) * nu;
+    ones_[0] = 0;
+    for (int i = 0; i < nu; ++i) ones_[i + 1] = ones_[i] + (row[i] != 0.f);
+    if (ones_[nu] == 0) {
+      std::fill(out, out + nu, 0.f);
+      continue;
     }
-    for (int i = 0; i < nu; ++i) tmp_[size_t(j) * nu + i] = static_cast<float>(acc_[i]);
+    bool any_partial = false;
+    for (int i = 0; i < nu; ++i) {
+      const bool clipped = i < ku || i + ku >= nu;
+      const uint32_t covered =
+          clipped ? 0 : ones_[size_t(i + ku) + 1] - ones_[size_t(i - ku)];
+      if (!clipped && covered == 0) {
+        acc_[i] = 0.0;
+        partial_[i] = 0;
+      } else if (!clipped && covered == uint32_t(2 * ku + 1)) {
+        acc_[i] = full;
+        partial_[i] = 0;
+      } else {
+        acc_[i] = 0.0;
+        partial_[i] = 1;
+        any_partial = true;
+      }
+    }
+    // Each run of partial cells sums its taps in ascending order, tap by tap over the run (no
+    // bounds test inside, so the loops vectorise across cells), as a plain per-cell loop would.
+    for (int a = 0; any_partial && a < nu;) {
+      if (!partial_[a]) {
+        ++a;
+        continue;
+      }
+      int b = a;
+      while (b < nu && partial_[b]) ++b;
+      for (int t = -ku; t <= ku; ++t) {
+        const float k = kernel_u_[t + ku];
+        const int lo = std::max(a, -t), hi = std::min(b, nu - t);
+        for (int i = lo; i < hi; ++i) acc_[i] += k * row[i + t];
+      }
+      a = b;
+    }
+    for (int i = 0; i < nu; ++i) out[i] = static_cast<float>(acc_[i]);
   }
   for (int j = 0; j < nv; ++j) {
     std::fill(acc_.begin(), acc_.end(), 0.0);

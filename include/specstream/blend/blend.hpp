@@ -15,6 +15,7 @@
 #pragma once
 
 #include <Eigen/Core>
+#include <cstdint>
 #include <span>
 #include <vector>
 
@@ -45,6 +46,8 @@ class BlendWeightBuilder {
  private:
   std::vector<float> mask_, tmp_;
   std::vector<double> acc_;
+  std::vector<uint32_t> ones_;    // per mask row: prefix counts of covered cells
+  std::vector<uint8_t> partial_;  // per cell of a row: its window is neither all 0 nor all 1
   std::vector<float> kernel_u_, kernel_v_;
 };
 
