@@ -110,8 +110,7 @@ void BlendWeightBuilder::build(std::span<const Eigen::Vector2d> interior_uv,
     bool any_partial = false;
     for (int i = 0; i < nu; ++i) {
       const bool clipped = i < ku || i + ku >= nu;
-      const uint32_t covered =
-          clipped ? 0 : ones_[size_t(i + ku) + 1] - ones_[size_t(i - ku)];
+      const uint32_t covered = clipped ? 0 : ones_[size_t(i + ku) + 1] - ones_[size_t(i - ku)];
       if (!clipped && covered == 0) {
         acc_[i] = 0.0;
         partial_[i] = 0;
