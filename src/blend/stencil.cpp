@@ -25,13 +25,13 @@ inline PositionContribution evaluate_position(const PatchSurface& s, const Eigen
 }
 
 // Four lanes of doubles (and of the int32 node indices). GCC's vector extensions: element-wise
-// IEEE operations, lowered to whatever vector width the clone's target has.
+// IEEE operations, lowered to the vector width of the function's target (AVX2 or SSE2).
 typedef double V4 __attribute__((vector_size(32)));
 typedef int32_t V4i __attribute__((vector_size(16)));
 
 // HeightGrid::sample (no slopes) on four (u, v) pairs, each lane as HeightGrid::locate and
 // sample compute it. Requires nu, nv >= 2 (then i + 1 and j + 1 are always nodes). (Vectors
-// pass by reference: by value, 32-byte vectors would need AVX in the baseline clone's ABI.)
+// pass by reference: by value, 32-byte vectors would need AVX in the baseline function's ABI.)
 __attribute__((always_inline)) inline void sample4(const sda::HeightGrid& g, const V4& u,
                                                    const V4& v, V4& out) {
   const V4 zero = {0, 0, 0, 0};

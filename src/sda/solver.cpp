@@ -98,8 +98,8 @@ void SdaSolver::fit(std::span<const Eigen::Vector3d> uvh, HeightGrid& grid) {
       for (int I = 0; I < C.nu; ++I) {
         double w = 0, wh = 0;
         if (rows_inside && I >= 1 && 2 * I + 2 < F.nu) {
-          // Every tap is a node, and no tap needs the hole test: a hole (w == 0, wh == 0)
-          // adds +0 to both sums, which leaves them unchanged (neither can be -0, as both
+          // Every tap is a node, and no tap needs the hole test: a hole (w == 0, wh == +-0)
+          // adds a zero to both sums, which leaves them unchanged (neither can be -0, as both
           // start at +0), so this is the loop below without its branches, and the same bits.
           // (The hole test's mispredictions were most of the pull's time.)
           const double* fw0 = F.w.data() + size_t(2 * J - 1) * F.nu + (2 * I - 1);
