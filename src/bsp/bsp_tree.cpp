@@ -27,6 +27,21 @@ Box3 box_of(const Item* b, const Item* e) {
   return box;
 }
 
+// Whether [b, e) is split at mid in the (coordinate on `axis`, index) order: every point of
+// [b, mid) before every point of [mid, e). left_hi and right_lo are the halves' extremes on
+// the axis; only points at a shared extreme need their indices compared.
+bool split_at(const Item* b, const Item* mid, const Item* e, int axis, double left_hi,
+              double right_lo) {
+  if (left_hi < right_lo) return true;
+  if (left_hi > right_lo) return false;
+  uint32_t left_last = 0, right_first = UINT32_MAX;
+  for (const Item* it = b; it != mid; ++it)
+    if (it->p[axis] == left_hi) left_last = std::max(left_last, it->idx);
+  for (const Item* it = mid; it != e; ++it)
+    if (it->p[axis] == right_lo) right_first = std::min(right_first, it->idx);
+  return left_last < right_first;
+}
+
 struct SplitResult {
   bool split = false;
   int axis = -1;
@@ -103,17 +118,25 @@ BspTree build_bsp(std::span<const Point> points, const BspParams& params,
             return x.p[A] < y.p[A] || (x.p[A] == y.p[A] && x.idx < y.idx);
           });
         };
-        if (axis == 0)
-          select.template operator()<0>();
-        else if (axis == 1)
-          select.template operator()<1>();
-        else
-          select.template operator()<2>();
         SplitResult& res = results[f];
         res.split = true;
         res.axis = axis;
         res.left_box = box_of(b, mid);
         res.right_box = box_of(mid, e);
+        // Points that come in the leaf order of a BSP built by this rule (a store's blocks
+        // do) are already split at every node above that tree's leaf size: then the two
+        // halves are the selection's halves and it is skipped (its order inside the halves
+        // is not kept, so the result is another order of the same leaves).
+        if (!split_at(b, mid, e, axis, res.left_box.hi[axis], res.right_box.lo[axis])) {
+          if (axis == 0)
+            select.template operator()<0>();
+          else if (axis == 1)
+            select.template operator()<1>();
+          else
+            select.template operator()<2>();
+          res.left_box = box_of(b, mid);
+          res.right_box = box_of(mid, e);
+        }
         res.split_value = 0.5 * (res.left_box.hi[axis] + res.right_box.lo[axis]);
       }
     });
@@ -156,9 +179,8 @@ BspTree build_bsp(std::span<const Point> points, const BspParams& params,
   });
   for (uint32_t id = 0; id < tree.nodes.size(); ++id)
     if (tree.nodes[id].is_leaf()) tree.leaves.push_back(id);
-  std::sort(tree.leaves.begin(), tree.leaves.end(), [&](uint32_t a, uint32_t b) {
-    return tree.nodes[a].begin < tree.nodes[b].begin;
-  });
+  std::sort(tree.leaves.begin(), tree.leaves.end(),
+            [&](uint32_t a, uint32_t b) { return tree.nodes[a].begin < tree.nodes[b].begin; });
   return tree;
 }
 

@@ -2,6 +2,7 @@
 #include "specstream/layout/layout.hpp"
 
 #include <tbb/blocked_range.h>
+#include <tbb/enumerable_thread_specific.h>
 #include <tbb/parallel_for.h>
 
 #include <Eigen/Cholesky>
@@ -24,6 +25,13 @@ double seconds_since(Clock::time_point t0) {
 struct ConeScratch {
   geom::MiniballSolver solver;
   std::vector<Eigen::Vector3d> buf;
+};
+// Group normals the clustering's test made for a node it accepted: `count` normals at
+// `offset` in one worker's buffer, for a leaf of `points` points.
+struct KeptGroups {
+  const std::vector<Eigen::Vector3d>* normals_of = nullptr;
+  size_t offset = 0;
+  uint32_t count = 0, points = 0;
 };
 struct GroupScratch {
   std::vector<uint32_t> ids;
@@ -302,11 +310,20 @@ PatchLayout build_layout(std::span<const Point> points, const LayoutParams& para
   const double max_half = 0.5 * params.max_aperture;
   bsp::BspParams bp;
   bp.leaf_size = params.leaf_max;
+  // An accepted node becomes a leaf as it is, so the group normals its test made are the
+  // leaf's: they are kept (keyed by the leaf's first point, unique among leaves) instead of
+  // being made a second time below. A worker appends them to its own buffer.
+  std::vector<KeptGroups> kept(n);
+  tbb::enumerable_thread_specific<std::vector<Eigen::Vector3d>> kept_normals;
   auto accept = [&](std::span<const uint32_t> ids, const Box3&) {
     ConeScratch& s = cone_scratch();
     s.buf.clear();
     if (!group_normals(ids, points, normals, params, s.buf)) return false;
-    return s.solver.cone(s.buf).half_angle <= max_half;
+    if (!(s.solver.cone(s.buf).half_angle <= max_half)) return false;
+    std::vector<Eigen::Vector3d>& buf = kept_normals.local();
+    kept[ids[0]] = {&buf, buf.size(), uint32_t(s.buf.size()), uint32_t(ids.size())};
+    buf.insert(buf.end(), s.buf.begin(), s.buf.end());
+    return true;
   };
   out.bsp = bsp::build_bsp(points, bp, accept);
   const bsp::BspTree& tree = out.bsp;
@@ -338,7 +355,14 @@ PatchLayout build_layout(std::span<const Point> points, const LayoutParams& para
         std::vector<Eigen::Vector3d>& buf = chunk_groups[c];
         for (uint32_t l = c * kChunk; l < std::min(nleaves, (c + 1) * kChunk); ++l) {
           out.leaves[l].group_begin = uint32_t(buf.size());
-          group_normals(leaf_ids(l), points, normals, params, buf);
+          const std::span<const uint32_t> ids = leaf_ids(l);
+          const KeptGroups& k = kept[ids[0]];
+          if (k.normals_of && k.points == ids.size()) {
+            const auto from = k.normals_of->begin() + std::ptrdiff_t(k.offset);
+            buf.insert(buf.end(), from, from + k.count);
+          } else {
+            group_normals(ids, points, normals, params, buf);
+          }
           out.leaves[l].group_end = uint32_t(buf.size());
         }
       }
@@ -380,6 +404,8 @@ PatchLayout build_layout(std::span<const Point> points, const LayoutParams& para
     }
   });
   std::vector<Eigen::Vector3d>().swap(normals);  // only group normals are used from here
+  std::vector<KeptGroups>().swap(kept);
+  kept_normals.clear();
   out.stats.leaf_patches = nleaves;
   for (const auto& lp : out.leaves)
     if (lp.end - lp.begin < params.leaf_min) ++out.stats.leaves_below_min;

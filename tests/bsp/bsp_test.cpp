@@ -4,8 +4,11 @@
 #include <tbb/global_control.h>
 #include <tbb/task_arena.h>
 
+#include <algorithm>
 #include <cmath>
 #include <cstring>
+#include <random>
+#include <set>
 
 #include "layout/samplers.hpp"
 #include "specstream/bsp/bsp_tree.hpp"
@@ -63,9 +66,9 @@ bool same_tree(const BspTree& a, const BspTree& b) {
   if (a.nodes.size() != b.nodes.size() || a.order != b.order || a.leaves != b.leaves) return false;
   for (size_t i = 0; i < a.nodes.size(); ++i) {
     const BspNode &x = a.nodes[i], &y = b.nodes[i];
-    if (std::memcmp(&x.box, &y.box, sizeof(Box3)) != 0 || x.axis != y.axis ||
-        x.split != y.split || x.begin != y.begin || x.end != y.end || x.left != y.left ||
-        x.right != y.right || x.parent != y.parent)
+    if (std::memcmp(&x.box, &y.box, sizeof(Box3)) != 0 || x.axis != y.axis || x.split != y.split ||
+        x.begin != y.begin || x.end != y.end || x.left != y.left || x.right != y.right ||
+        x.parent != y.parent)
       return false;
   }
   return true;
@@ -144,4 +147,114 @@ TEST(Bsp, DeterministicAcrossThreadCounts) {
   tbb::task_arena(2).execute([&] { two = build_bsp(s, 30); });
   EXPECT_TRUE(same_tree(one, two));
   EXPECT_TRUE(same_tree(one, build_bsp(s, 30)));
+}
+
+// The leaves of a tree, each as the set of its points (given as ids into the same array).
+std::vector<std::set<uint32_t>> leaf_sets(const BspTree& t, std::span<const uint32_t> id_of) {
+  std::vector<std::set<uint32_t>> sets;
+  for (uint32_t id : t.leaves) {
+    std::set<uint32_t>& s = sets.emplace_back();
+    for (uint32_t k = t.nodes[id].begin; k < t.nodes[id].end; ++k) s.insert(id_of[t.order[k]]);
+  }
+  return sets;
+}
+
+bool same_nodes(const BspTree& a, const BspTree& b) {
+  if (a.nodes.size() != b.nodes.size() || a.leaves != b.leaves) return false;
+  for (size_t i = 0; i < a.nodes.size(); ++i) {
+    const BspNode &x = a.nodes[i], &y = b.nodes[i];
+    if (std::memcmp(&x.box, &y.box, sizeof(Box3)) != 0 || x.axis != y.axis || x.split != y.split ||
+        x.begin != y.begin || x.end != y.end || x.left != y.left || x.right != y.right)
+      return false;
+  }
+  return true;
+}
+
+// Points handed over in the leaf order of a tree built by the same rule (as a store's blocks
+// are) give that tree again, though its splits are then found without selections: the same
+// nodes, and leaves holding the same points. With coordinates on a coarse lattice many points
+// tie at the medians, which the (coordinate, index) order has to break the same way in both.
+TEST(Bsp, PointsInLeafOrderGiveTheSameTree) {
+  for (const bool lattice : {false, true}) {
+    auto pts = samplers::sample_torus(30000, 1.0, 0.3, 12);
+    if (lattice)
+      for (Point& q : pts)
+        for (double& c : q.p) c = std::round(c * 40) / 40 + 0.0;  // no -0: boxes compare as bytes
+    std::mt19937_64 rng(13);
+    std::shuffle(pts.begin(), pts.end(), rng);
+    std::vector<uint32_t> same(pts.size());
+    for (uint32_t i = 0; i < same.size(); ++i) same[i] = i;
+    for (const uint32_t leaf : {1u, 7u, 128u}) {
+      const BspTree first = build_bsp(pts, leaf);
+      std::vector<Point> ordered(pts.size());
+      for (size_t k = 0; k < pts.size(); ++k) ordered[k] = pts[first.order[k]];
+      const BspTree again = build_bsp(ordered, leaf);
+      check_invariants(again, ordered, leaf);
+      EXPECT_TRUE(same_nodes(first, again)) << "leaf size " << leaf << ", lattice " << lattice;
+      // again's ids are positions in first's order.
+      EXPECT_EQ(leaf_sets(first, same), leaf_sets(again, first.order))
+          << "leaf size " << leaf << ", lattice " << lattice;
+      if (leaf == 1) {
+        // Every split was already made: the order is unchanged.
+        EXPECT_EQ(again.order, same);
+      }
+    }
+  }
+  // Below the given order's leaf size the splits are selected as from any order: on points
+  // without ties, a finer tree over the leaf-ordered points is the finer tree of the shuffle.
+  const auto pts = samplers::sample_torus(30000, 1.0, 0.3, 14);
+  const BspTree coarse = build_bsp(pts, 128);
+  std::vector<Point> ordered(pts.size());
+  for (size_t k = 0; k < pts.size(); ++k) ordered[k] = pts[coarse.order[k]];
+  std::vector<uint32_t> same(pts.size());
+  for (uint32_t i = 0; i < same.size(); ++i) same[i] = i;
+  const BspTree fine = build_bsp(pts, 10);
+  const BspTree fine_again = build_bsp(ordered, 10);
+  EXPECT_TRUE(same_nodes(fine, fine_again));
+  EXPECT_EQ(leaf_sets(fine, same), leaf_sets(fine_again, coarse.order));
+}
+
+// The leaf sets of the rule itself, by sorting: median split on the longest axis of the tight
+// box in the (coordinate, index) order, down to leaf_size.
+void reference_leaves(std::span<const Point> pts, std::vector<uint32_t> ids, uint32_t leaf_size,
+                      std::vector<std::set<uint32_t>>& out) {
+  if (ids.size() <= std::max<uint32_t>(1, leaf_size)) {
+    out.emplace_back(ids.begin(), ids.end());
+    return;
+  }
+  Box3 box;
+  for (uint32_t i : ids) box.add(pts[i].p);
+  const int a = box.longest_axis();
+  std::sort(ids.begin(), ids.end(), [&](uint32_t x, uint32_t y) {
+    return pts[x].p[a] < pts[y].p[a] || (pts[x].p[a] == pts[y].p[a] && x < y);
+  });
+  const auto mid = ids.begin() + std::ptrdiff_t(ids.size() / 2);
+  reference_leaves(pts, std::vector<uint32_t>(ids.begin(), mid), leaf_size, out);
+  reference_leaves(pts, std::vector<uint32_t>(mid, ids.end()), leaf_size, out);
+}
+
+// Many small clouds on a lattice of three values per axis (nearly every split has ties at its
+// median), in random order and in the leaf order of a coarser tree: the build's leaves are
+// the rule's, whichever selections it could skip.
+TEST(Bsp, TiesAtTheMedianFollowTheIndexOrder) {
+  std::mt19937_64 rng(15);
+  std::uniform_int_distribution<int> coord(0, 2);
+  std::uniform_int_distribution<uint32_t> count(8, 300);
+  for (int trial = 0; trial < 400; ++trial) {
+    std::vector<Point> pts(count(rng));
+    for (Point& q : pts)
+      for (int a = 0; a < 3; ++a) q.p[a] = coord(rng) * (a == 0 ? 1.0 : a == 1 ? 0.9 : 0.8);
+    std::vector<uint32_t> same(pts.size());
+    for (uint32_t i = 0; i < same.size(); ++i) same[i] = i;
+    const BspTree coarse = build_bsp(pts, 16);
+    std::vector<Point> ordered(pts.size());
+    for (size_t k = 0; k < pts.size(); ++k) ordered[k] = pts[coarse.order[k]];
+    for (const uint32_t leaf : {1u, 3u, 16u}) {
+      std::vector<std::set<uint32_t>> expect, expect_ordered;
+      reference_leaves(pts, same, leaf, expect);
+      reference_leaves(ordered, same, leaf, expect_ordered);
+      ASSERT_EQ(leaf_sets(build_bsp(pts, leaf), same), expect) << trial << " " << leaf;
+      ASSERT_EQ(leaf_sets(build_bsp(ordered, leaf), same), expect_ordered) << trial << " " << leaf;
+    }
+  }
 }
