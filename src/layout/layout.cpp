@@ -2,13 +2,14 @@
 #include "specstream/layout/layout.hpp"
 
 #include <tbb/blocked_range.h>
-#include <tbb/enumerable_thread_specific.h>
 #include <tbb/parallel_for.h>
 
 #include <Eigen/Cholesky>
 #include <Eigen/Geometry>
 #include <algorithm>
 #include <chrono>
+#include <memory>
+#include <mutex>
 #include <string>
 
 #include "internal.hpp"
@@ -26,13 +27,59 @@ struct ConeScratch {
   geom::MiniballSolver solver;
   std::vector<Eigen::Vector3d> buf;
 };
-// Group normals the clustering's test made for a node it accepted: `count` normals at
-// `offset` in one worker's buffer, for a leaf of `points` points.
+// Group normals the clustering's test made for the nodes it accepted (each becomes a leaf as
+// it is): per leaf its first point, its size, and `count` normals at `offset` in `normals`.
+// The arrays come from a pool and go back to it, so a block's layout allocates nothing for
+// them once the pool has warmed up (a fresh array per block was page faults and unmaps).
 struct KeptGroups {
-  const std::vector<Eigen::Vector3d>* normals_of = nullptr;
-  size_t offset = 0;
-  uint32_t count = 0, points = 0;
+  struct Leaf {
+    uint32_t first, points, count;
+    uint64_t offset;
+  };
+  std::mutex mutex;  // the clustering tests nodes in parallel
+  std::vector<Leaf> leaves;
+  std::vector<Eigen::Vector3d> normals;
+
+  void keep(std::span<const uint32_t> ids, std::span<const Eigen::Vector3d> groups) {
+    std::lock_guard<std::mutex> lock(mutex);
+    leaves.push_back({ids[0], uint32_t(ids.size()), uint32_t(groups.size()), normals.size()});
+    normals.insert(normals.end(), groups.begin(), groups.end());
+  }
+  // The kept groups of the leaf whose points are `ids`, or an empty span. (A leaf is found by
+  // its first point, which no other leaf holds; `leaves` must be sorted by it.)
+  std::span<const Eigen::Vector3d> find(std::span<const uint32_t> ids) const {
+    const auto it = std::lower_bound(leaves.begin(), leaves.end(), ids[0],
+                                     [](const Leaf& l, uint32_t x) { return l.first < x; });
+    if (it == leaves.end() || it->first != ids[0] || it->points != ids.size()) return {};
+    return std::span<const Eigen::Vector3d>(normals).subspan(it->offset, it->count);
+  }
 };
+
+class KeptGroupsPool {
+ public:
+  std::unique_ptr<KeptGroups> take() {
+    std::lock_guard<std::mutex> lock(mutex_);
+    if (free_.empty()) return std::make_unique<KeptGroups>();
+    std::unique_ptr<KeptGroups> k = std::move(free_.back());
+    free_.pop_back();
+    return k;
+  }
+  void give(std::unique_ptr<KeptGroups> k) {
+    k->leaves.clear();
+    k->normals.clear();
+    std::lock_guard<std::mutex> lock(mutex_);
+    free_.push_back(std::move(k));
+  }
+
+ private:
+  std::mutex mutex_;
+  std::vector<std::unique_ptr<KeptGroups>> free_;
+};
+KeptGroupsPool& kept_groups_pool() {
+  static KeptGroupsPool pool;
+  return pool;
+}
+
 struct GroupScratch {
   std::vector<uint32_t> ids;
   std::vector<double> dev;
@@ -71,8 +118,7 @@ double spacing_of(const bsp::BspTree& t, uint32_t node) {
   while (t.nodes[v].count() < 8 && t.nodes[v].parent >= 0) v = t.nodes[v].parent;
   const auto& nd = t.nodes[v];
   const double e0 = nd.box.extent(0), e1 = nd.box.extent(1), e2 = nd.box.extent(2);
-  const double area =
-      std::sqrt(e0 * e1 * e0 * e1 + e0 * e2 * e0 * e2 + e1 * e2 * e1 * e2);
+  const double area = std::sqrt(e0 * e1 * e0 * e1 + e0 * e2 * e0 * e2 + e1 * e2 * e1 * e2);
   return std::sqrt(area / double(nd.count()));
 }
 
@@ -214,8 +260,8 @@ bool group_normals(std::span<const uint32_t> ids, std::span<const Point> points,
     }
     // In-plane coordinates: any orthonormal pair across the mean normal (the group's normals
     // agree closely enough for their mean to be the plane's normal, or a test below fails).
-    const Eigen::Vector3d axis_w = nm.squaredNorm() > 1e-24 ? nm.normalized()
-                                                            : Eigen::Vector3d::UnitZ();
+    const Eigen::Vector3d axis_w =
+        nm.squaredNorm() > 1e-24 ? nm.normalized() : Eigen::Vector3d::UnitZ();
     const Eigen::Vector3d eu = axis_w.unitOrthogonal(), ev = axis_w.cross(eu);
     const int p = m >= 12 ? 5 : 2;
     using Vec5 = Eigen::Matrix<double, 5, 1>;
@@ -311,22 +357,24 @@ PatchLayout build_layout(std::span<const Point> points, const LayoutParams& para
   bsp::BspParams bp;
   bp.leaf_size = params.leaf_max;
   // An accepted node becomes a leaf as it is, so the group normals its test made are the
-  // leaf's: they are kept (keyed by the leaf's first point, unique among leaves) instead of
-  // being made a second time below. A worker appends them to its own buffer.
-  std::vector<KeptGroups> kept(n);
-  tbb::enumerable_thread_specific<std::vector<Eigen::Vector3d>> kept_normals;
+  // leaf's: they are kept instead of being made a second time below.
+  struct GiveBack {
+    std::unique_ptr<KeptGroups> k = kept_groups_pool().take();
+    ~GiveBack() { kept_groups_pool().give(std::move(k)); }
+  } kept_holder;
+  KeptGroups& kept = *kept_holder.k;
   auto accept = [&](std::span<const uint32_t> ids, const Box3&) {
     ConeScratch& s = cone_scratch();
     s.buf.clear();
     if (!group_normals(ids, points, normals, params, s.buf)) return false;
     if (!(s.solver.cone(s.buf).half_angle <= max_half)) return false;
-    std::vector<Eigen::Vector3d>& buf = kept_normals.local();
-    kept[ids[0]] = {&buf, buf.size(), uint32_t(s.buf.size()), uint32_t(ids.size())};
-    buf.insert(buf.end(), s.buf.begin(), s.buf.end());
+    kept.keep(ids, s.buf);
     return true;
   };
   out.bsp = bsp::build_bsp(points, bp, accept);
   const bsp::BspTree& tree = out.bsp;
+  std::sort(kept.leaves.begin(), kept.leaves.end(),
+            [](const KeptGroups::Leaf& a, const KeptGroups::Leaf& b) { return a.first < b.first; });
 
   std::vector<Eigen::Vector3d> pos_ord;
   resize_with_huge_pages(pos_ord, n);
@@ -356,10 +404,9 @@ PatchLayout build_layout(std::span<const Point> points, const LayoutParams& para
         for (uint32_t l = c * kChunk; l < std::min(nleaves, (c + 1) * kChunk); ++l) {
           out.leaves[l].group_begin = uint32_t(buf.size());
           const std::span<const uint32_t> ids = leaf_ids(l);
-          const KeptGroups& k = kept[ids[0]];
-          if (k.normals_of && k.points == ids.size()) {
-            const auto from = k.normals_of->begin() + std::ptrdiff_t(k.offset);
-            buf.insert(buf.end(), from, from + k.count);
+          const std::span<const Eigen::Vector3d> groups = kept.find(ids);
+          if (!groups.empty()) {
+            buf.insert(buf.end(), groups.begin(), groups.end());
           } else {
             group_normals(ids, points, normals, params, buf);
           }
@@ -404,8 +451,6 @@ PatchLayout build_layout(std::span<const Point> points, const LayoutParams& para
     }
   });
   std::vector<Eigen::Vector3d>().swap(normals);  // only group normals are used from here
-  std::vector<KeptGroups>().swap(kept);
-  kept_normals.clear();
   out.stats.leaf_patches = nleaves;
   for (const auto& lp : out.leaves)
     if (lp.end - lp.begin < params.leaf_min) ++out.stats.leaves_below_min;
@@ -442,7 +487,7 @@ PatchLayout build_layout(std::span<const Point> points, const LayoutParams& para
   t0 = Clock::now();
   const std::vector<uint32_t> block_starts =
       merge_block_starts(tree, out.leaves, params.merge_block_points);
-  detail::MergeInput mi{out.group_normals, pos_ord, out.leaves, out.leaf_neighbour_offsets,
+  detail::MergeInput mi{out.group_normals,   pos_ord,     out.leaves, out.leaf_neighbour_offsets,
                         out.leaf_neighbours, block_starts};
   detail::MergeStats ms;
   const std::vector<uint32_t> root_of = detail::merge_patches(mi, params, ms);
@@ -488,8 +533,7 @@ PatchLayout build_layout(std::span<const Point> points, const LayoutParams& para
       P.cone = s.solver.cone(s.buf);
       std::sort(P.points.begin(), P.points.end());
       std::sort(P.neighbours.begin(), P.neighbours.end());
-      P.neighbours.erase(std::unique(P.neighbours.begin(), P.neighbours.end()),
-                         P.neighbours.end());
+      P.neighbours.erase(std::unique(P.neighbours.begin(), P.neighbours.end()), P.neighbours.end());
       for (uint32_t i : P.points) out.home_patch[i] = pid;
     }
   });

@@ -6,8 +6,8 @@
 
 #include <Eigen/Dense>
 #include <chrono>
-#include <ctime>
 #include <cstring>
+#include <ctime>
 #include <random>
 #include <set>
 
@@ -20,8 +20,12 @@ using namespace specstream::layout;
 
 namespace {
 
-Eigen::Vector3d pos(const Point& q) { return {q.p[0], q.p[1], q.p[2]}; }
-Eigen::Vector3d nrm(const Point& q) { return Eigen::Vector3d(q.n[0], q.n[1], q.n[2]).normalized(); }
+Eigen::Vector3d pos(const Point& q) {
+  return {q.p[0], q.p[1], q.p[2]};
+}
+Eigen::Vector3d nrm(const Point& q) {
+  return Eigen::Vector3d(q.n[0], q.n[1], q.n[2]).normalized();
+}
 
 // Largest angle (radians) by which a point's own normal lies outside its patch's cone, over the
 // last check_layout call: the cone bounds the group normals (means of <= normal_group_points
@@ -72,8 +76,8 @@ void check_layout(const PatchLayout& L, std::span<const Point> pts, const Layout
     }
     for (uint32_t q : P.neighbours) {
       ASSERT_NE(q, pid);
-      ASSERT_TRUE(std::binary_search(L.patches[q].neighbours.begin(),
-                                     L.patches[q].neighbours.end(), pid));
+      ASSERT_TRUE(
+          std::binary_search(L.patches[q].neighbours.begin(), L.patches[q].neighbours.end(), pid));
     }
     if (pid > 0) {
       ASSERT_LT(L.patches[pid - 1].leaves.front(), P.leaves.front());
@@ -109,8 +113,8 @@ bool same_layout(const PatchLayout& a, const PatchLayout& b) {
 TEST(Layout, LeafNeighboursMatchBruteForce) {
   for (int surface = 0; surface < 2; ++surface) {
     const size_t n = 4000;
-    const auto pts = surface == 0 ? samplers::sample_sphere(n, 1.0, 21)
-                                  : samplers::sample_flat_and_bumpy(n, 22);
+    const auto pts =
+        surface == 0 ? samplers::sample_sphere(n, 1.0, 21) : samplers::sample_flat_and_bumpy(n, 22);
     LayoutParams p;
     p.leaf_max = 40;
     const PatchLayout L = build_layout(pts, p);
@@ -252,8 +256,10 @@ TEST(Layout, BlockwiseMergingKeepsConditionsAndCrossesBlocks) {
   serial.merge_block_points = 0;
   const PatchLayout c = build_layout(pts, serial);
   check_layout(c, pts, serial);
-  std::printf("blockwise: %u blocks, %zu patches (%zu across block borders); one serial merge: "
-              "%zu patches\n", nblocks, a.patches.size(), crossing, c.patches.size());
+  std::printf(
+      "blockwise: %u blocks, %zu patches (%zu across block borders); one serial merge: "
+      "%zu patches\n",
+      nblocks, a.patches.size(), crossing, c.patches.size());
   EXPECT_GE(nblocks, 8u);
   EXPECT_GT(crossing, 0u);
   EXPECT_LE(double(a.patches.size()), 1.15 * double(c.patches.size()));
@@ -382,11 +388,12 @@ TEST(Layout, NoisyNormalsKeepThePatchCountAndHeightFields) {
   check_layout(E, exact, p);
   check_layout(N, noisy, p, M_PI / 2);  // raw noisy normals: only the cone of the groups holds
   const auto [excess, worst] = true_normal_excess(N, exact);
-  std::printf("torus 120k: exact normals %zu patches; 30 deg noise: %zu patches (%llu groups "
-              "for 120000 points), raw-normal cones %zu patches; true normals at most %.1f deg "
-              "from the axis, %.1f outside the cone\n",
-              E.patches.size(), N.patches.size(), (unsigned long long)N.stats.normal_groups,
-              R.patches.size(), worst * 180 / M_PI, excess * 180 / M_PI);
+  std::printf(
+      "torus 120k: exact normals %zu patches; 30 deg noise: %zu patches (%llu groups "
+      "for 120000 points), raw-normal cones %zu patches; true normals at most %.1f deg "
+      "from the axis, %.1f outside the cone\n",
+      E.patches.size(), N.patches.size(), (unsigned long long)N.stats.normal_groups,
+      R.patches.size(), worst * 180 / M_PI, excess * 180 / M_PI);
   EXPECT_LE(double(N.patches.size()), 1.5 * double(E.patches.size()));
   EXPECT_GE(double(R.patches.size()), 5.0 * double(E.patches.size()));
   EXPECT_LT(worst, M_PI / 2 - 10 * M_PI / 180);  // a height field with margin
@@ -457,6 +464,30 @@ TEST(Layout, GroupNormalsIgnoreIdOrder) {
   for (size_t k = 0; k < c.size(); ++k) EXPECT_EQ(c[k], n[slab[k]]);
 }
 
+// The group normals a layout gives each leaf are those group_normals makes from the leaf's
+// points (the clustering keeps the ones its test made for the nodes it accepted), including the
+// leaves whose groups fell back to raw normals and those accepted without a test.
+TEST(Layout, LeafGroupNormalsAreTheLeavesOwn) {
+  const auto pts = perturb_normals(samplers::sample_torus(20000, 1.0, 0.35, 81), 0.4, 82);
+  std::vector<Eigen::Vector3d> n(pts.size());
+  for (size_t i = 0; i < pts.size(); ++i) n[i] = nrm(pts[i]);
+  LayoutParams p;
+  p.leaf_max = 60;
+  const PatchLayout L = build_layout(pts, p);
+  size_t averaged = 0;
+  std::vector<Eigen::Vector3d> own;
+  for (const LeafPatch& lp : L.leaves) {
+    const auto ids = std::span<const uint32_t>(L.bsp.order).subspan(lp.begin, lp.end - lp.begin);
+    own.clear();
+    group_normals(ids, pts, n, p, own);
+    ASSERT_EQ(own.size(), lp.group_end - lp.group_begin);
+    averaged += ids.size() - own.size();
+    for (size_t k = 0; k < own.size(); ++k)
+      ASSERT_EQ(std::memcmp(&own[k], &L.group_normals[lp.group_begin + k], sizeof(own[k])), 0);
+  }
+  EXPECT_GT(averaged, pts.size() / 4);  // noisy normals: many groups were averaged
+}
+
 // Timing on large inputs: run with --gtest_also_run_disabled_tests.
 TEST(Layout, DISABLED_Timing) {
   for (size_t n : {size_t(460800), size_t(1000000)}) {
@@ -465,9 +496,10 @@ TEST(Layout, DISABLED_Timing) {
     const PatchLayout L = build_layout(pts, LayoutParams{});
     const double cpu = double(std::clock() - c0) / CLOCKS_PER_SEC;
     const auto& s = L.stats;
-    std::printf("%zu points: %u leaves, %llu leaf pairs, %u patches; clustering %.3f s, "
-                "neighbours %.3f s, merging %.3f s, total %.3f s (process CPU %.3f s)\n",
-                n, s.leaf_patches, (unsigned long long)s.leaf_neighbour_pairs, s.patches,
-                s.seconds_clustering, s.seconds_neighbours, s.seconds_merging, s.seconds_total, cpu);
+    std::printf(
+        "%zu points: %u leaves, %llu leaf pairs, %u patches; clustering %.3f s, "
+        "neighbours %.3f s, merging %.3f s, total %.3f s (process CPU %.3f s)\n",
+        n, s.leaf_patches, (unsigned long long)s.leaf_neighbour_pairs, s.patches,
+        s.seconds_clustering, s.seconds_neighbours, s.seconds_merging, s.seconds_total, cpu);
   }
 }
