@@ -28,30 +28,36 @@ struct ConeScratch {
   std::vector<Eigen::Vector3d> buf;
 };
 // Group normals the clustering's test made for the nodes it accepted (each becomes a leaf as
-// it is): per leaf its first point, its size, and `count` normals at `offset` in `normals`.
+// it is): per leaf its first point, its size, its cone, and `count` normals at `offset` in
+// `normals`.
 // The arrays come from a pool and go back to it, so a block's layout allocates nothing for
 // them once the pool has warmed up (a fresh array per block was page faults and unmaps).
 struct KeptGroups {
   struct Leaf {
     uint32_t first, points, count;
     uint64_t offset;
+    geom::NormalCone cone;
   };
   std::mutex mutex;  // the clustering tests nodes in parallel
   std::vector<Leaf> leaves;
   std::vector<Eigen::Vector3d> normals;
 
-  void keep(std::span<const uint32_t> ids, std::span<const Eigen::Vector3d> groups) {
+  void keep(std::span<const uint32_t> ids, std::span<const Eigen::Vector3d> groups,
+            const geom::NormalCone& cone) {
     std::lock_guard<std::mutex> lock(mutex);
-    leaves.push_back({ids[0], uint32_t(ids.size()), uint32_t(groups.size()), normals.size()});
+    leaves.push_back({ids[0], uint32_t(ids.size()), uint32_t(groups.size()), normals.size(), cone});
     normals.insert(normals.end(), groups.begin(), groups.end());
   }
-  // The kept groups of the leaf whose points are `ids`, or an empty span. (A leaf is found by
-  // its first point, which no other leaf holds; `leaves` must be sorted by it.)
-  std::span<const Eigen::Vector3d> find(std::span<const uint32_t> ids) const {
+  // What was kept for the leaf whose points are `ids`, or null. (A leaf is found by its
+  // first point, which no other leaf holds; `leaves` must be sorted by it.)
+  const Leaf* find(std::span<const uint32_t> ids) const {
     const auto it = std::lower_bound(leaves.begin(), leaves.end(), ids[0],
                                      [](const Leaf& l, uint32_t x) { return l.first < x; });
-    if (it == leaves.end() || it->first != ids[0] || it->points != ids.size()) return {};
-    return std::span<const Eigen::Vector3d>(normals).subspan(it->offset, it->count);
+    if (it == leaves.end() || it->first != ids[0] || it->points != ids.size()) return nullptr;
+    return &*it;
+  }
+  std::span<const Eigen::Vector3d> groups(const Leaf& l) const {
+    return std::span<const Eigen::Vector3d>(normals).subspan(l.offset, l.count);
   }
 };
 
@@ -367,8 +373,9 @@ PatchLayout build_layout(std::span<const Point> points, const LayoutParams& para
     ConeScratch& s = cone_scratch();
     s.buf.clear();
     if (!group_normals(ids, points, normals, params, s.buf)) return false;
-    if (!(s.solver.cone(s.buf).half_angle <= max_half)) return false;
-    kept.keep(ids, s.buf);
+    const geom::NormalCone cone = s.solver.cone(s.buf);
+    if (!(cone.half_angle <= max_half)) return false;
+    kept.keep(ids, s.buf, cone);
     return true;
   };
   out.bsp = bsp::build_bsp(points, bp, accept);
@@ -404,8 +411,8 @@ PatchLayout build_layout(std::span<const Point> points, const LayoutParams& para
         for (uint32_t l = c * kChunk; l < std::min(nleaves, (c + 1) * kChunk); ++l) {
           out.leaves[l].group_begin = uint32_t(buf.size());
           const std::span<const uint32_t> ids = leaf_ids(l);
-          const std::span<const Eigen::Vector3d> groups = kept.find(ids);
-          if (!groups.empty()) {
+          if (const KeptGroups::Leaf* k = kept.find(ids)) {
+            const auto groups = kept.groups(*k);
             buf.insert(buf.end(), groups.begin(), groups.end());
           } else {
             group_normals(ids, points, normals, params, buf);
@@ -445,8 +452,12 @@ PatchLayout build_layout(std::span<const Point> points, const LayoutParams& para
       Eigen::Vector3d c = Eigen::Vector3d::Zero();
       for (uint32_t k = nd.begin; k < nd.end; ++k) c += pos_ord[k];
       lp.centroid = c / double(nd.count());
-      lp.cone = s.solver.cone(std::span<const Eigen::Vector3d>(out.group_normals)
-                                  .subspan(lp.group_begin, lp.group_end - lp.group_begin));
+      const KeptGroups::Leaf* kept_leaf =
+          kept.find(std::span<const uint32_t>(tree.order).subspan(nd.begin, nd.count()));
+      lp.cone = kept_leaf
+                    ? kept_leaf->cone
+                    : s.solver.cone(std::span<const Eigen::Vector3d>(out.group_normals)
+                                        .subspan(lp.group_begin, lp.group_end - lp.group_begin));
       lp.spacing = spacing_of(tree, lp.node);
     }
   });

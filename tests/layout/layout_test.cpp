@@ -465,8 +465,9 @@ TEST(Layout, GroupNormalsIgnoreIdOrder) {
 }
 
 // The group normals a layout gives each leaf are those group_normals makes from the leaf's
-// points (the clustering keeps the ones its test made for the nodes it accepted), including the
-// leaves whose groups fell back to raw normals and those accepted without a test.
+// points, and its cone theirs (the clustering keeps what its test made for the nodes it
+// accepted), including the leaves whose groups fell back to raw normals and those accepted
+// without a test.
 TEST(Layout, LeafGroupNormalsAreTheLeavesOwn) {
   const auto pts = perturb_normals(samplers::sample_torus(20000, 1.0, 0.35, 81), 0.4, 82);
   std::vector<Eigen::Vector3d> n(pts.size());
@@ -484,6 +485,10 @@ TEST(Layout, LeafGroupNormalsAreTheLeavesOwn) {
     averaged += ids.size() - own.size();
     for (size_t k = 0; k < own.size(); ++k)
       ASSERT_EQ(std::memcmp(&own[k], &L.group_normals[lp.group_begin + k], sizeof(own[k])), 0);
+    // And the leaf's cone is the one of those normals.
+    const geom::NormalCone cone = geom::normal_cone(own);
+    ASSERT_EQ(cone.half_angle, lp.cone.half_angle);
+    ASSERT_EQ(cone.axis, lp.cone.axis);
   }
   EXPECT_GT(averaged, pts.size() / 4);  // noisy normals: many groups were averaged
 }
