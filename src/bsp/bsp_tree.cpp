@@ -42,6 +42,22 @@ bool split_at(const Item* b, const Item* mid, const Item* e, int axis, double le
   return left_last < right_first;
 }
 
+// True when [b, e) is certainly not split at mid: one of the first few points of the lower
+// half comes after one of the first few of the upper half in the (coordinate, index) order.
+bool probe_unsplit(const Item* b, const Item* mid, const Item* e, int axis) {
+  const ptrdiff_t k = std::min<ptrdiff_t>({8, mid - b, e - mid});
+  auto after = [axis](const Item& x, const Item& y) {
+    return x.p[axis] > y.p[axis] || (x.p[axis] == y.p[axis] && x.idx > y.idx);
+  };
+  const Item* top = b;
+  const Item* bottom = mid;
+  for (ptrdiff_t i = 1; i < k; ++i) {
+    if (after(b[i], *top)) top = b + i;
+    if (after(*bottom, mid[i])) bottom = mid + i;
+  }
+  return after(*top, *bottom);
+}
+
 struct SplitResult {
   bool split = false;
   int axis = -1;
@@ -121,13 +137,19 @@ BspTree build_bsp(std::span<const Point> points, const BspParams& params,
         SplitResult& res = results[f];
         res.split = true;
         res.axis = axis;
-        res.left_box = box_of(b, mid);
-        res.right_box = box_of(mid, e);
         // Points that come in the leaf order of a BSP built by this rule (a store's blocks
         // do) are already split at every node above that tree's leaf size: then the two
-        // halves are the selection's halves and it is skipped (its order inside the halves
-        // is not kept, so the result is another order of the same leaves).
-        if (!split_at(b, mid, e, axis, res.left_box.hi[axis], res.right_box.lo[axis])) {
+        // halves are the selection's halves and it is skipped. (The selection would have
+        // reordered the points inside each half; skipped, the leaves are the same point sets
+        // in another order.) A look at the first few points of each half settles most
+        // other inputs before the halves' boxes are made for the full check.
+        bool split = !probe_unsplit(b, mid, e, axis);
+        if (split) {
+          res.left_box = box_of(b, mid);
+          res.right_box = box_of(mid, e);
+          split = split_at(b, mid, e, axis, res.left_box.hi[axis], res.right_box.lo[axis]);
+        }
+        if (!split) {
           if (axis == 0)
             select.template operator()<0>();
           else if (axis == 1)
