@@ -29,9 +29,9 @@ struct ConeScratch {
 };
 // Group normals the clustering's test made for the nodes it accepted (each becomes a leaf as
 // it is): per leaf its first point, its size, its cone, and `count` normals at `offset` in
-// `normals`.
-// The arrays come from a pool and go back to it, so a block's layout allocates nothing for
-// them once the pool has warmed up (a fresh array per block was page faults and unmaps).
+// `normals`. The arrays come from a pool and go back to it, so a block's layout allocates
+// nothing for them once the pool is warm. (With fresh arrays for every block, the 200 M
+// layout phase spent 26 s in the kernel, against 19-22 s with the pool.)
 struct KeptGroups {
   struct Leaf {
     uint32_t first, points, count;
