@@ -8,7 +8,6 @@
 #include <Eigen/Geometry>
 #include <algorithm>
 #include <chrono>
-#include <memory>
 #include <mutex>
 #include <string>
 
@@ -29,9 +28,8 @@ struct ConeScratch {
 };
 // Group normals the clustering's test made for the nodes it accepted (each becomes a leaf as
 // it is): per leaf its first point, its size, its cone, and `count` normals at `offset` in
-// `normals`. The arrays come from a pool and go back to it, so a block's layout allocates
-// nothing for them once the pool is warm. (With fresh arrays for every block, the 200 M
-// layout phase spent 26 s in the kernel, against 19-22 s with the pool.)
+// `normals`. The normals take the place of the per-chunk arrays the leaves' groups were made
+// in before, so the layout holds no more memory than it did.
 struct KeptGroups {
   struct Leaf {
     uint32_t first, points, count;
@@ -60,31 +58,6 @@ struct KeptGroups {
     return std::span<const Eigen::Vector3d>(normals).subspan(l.offset, l.count);
   }
 };
-
-class KeptGroupsPool {
- public:
-  std::unique_ptr<KeptGroups> take() {
-    std::lock_guard<std::mutex> lock(mutex_);
-    if (free_.empty()) return std::make_unique<KeptGroups>();
-    std::unique_ptr<KeptGroups> k = std::move(free_.back());
-    free_.pop_back();
-    return k;
-  }
-  void give(std::unique_ptr<KeptGroups> k) {
-    k->leaves.clear();
-    k->normals.clear();
-    std::lock_guard<std::mutex> lock(mutex_);
-    free_.push_back(std::move(k));
-  }
-
- private:
-  std::mutex mutex_;
-  std::vector<std::unique_ptr<KeptGroups>> free_;
-};
-KeptGroupsPool& kept_groups_pool() {
-  static KeptGroupsPool pool;
-  return pool;
-}
 
 struct GroupScratch {
   std::vector<uint32_t> ids;
@@ -364,11 +337,10 @@ PatchLayout build_layout(std::span<const Point> points, const LayoutParams& para
   bp.leaf_size = params.leaf_max;
   // An accepted node becomes a leaf as it is, so the group normals its test made are the
   // leaf's: they are kept instead of being made a second time below.
-  struct GiveBack {
-    std::unique_ptr<KeptGroups> k = kept_groups_pool().take();
-    ~GiveBack() { kept_groups_pool().give(std::move(k)); }
-  } kept_holder;
-  KeptGroups& kept = *kept_holder.k;
+  // A leaf has at most one group normal per point, so `normals` never grows past n (reserved,
+  // not touched: only what is kept is paged in).
+  KeptGroups kept;
+  kept.normals.reserve(n);
   auto accept = [&](std::span<const uint32_t> ids, const Box3&) {
     ConeScratch& s = cone_scratch();
     s.buf.clear();
@@ -393,53 +365,64 @@ PatchLayout build_layout(std::span<const Point> points, const LayoutParams& para
   });
   const uint32_t nleaves = uint32_t(tree.leaves.size());
   out.leaves.resize(nleaves);
-  // Group normals of the leaves, computed once: fixed chunks of leaves (never derived from the
-  // thread count) fill chunk-local arrays in parallel, which are then concatenated in chunk
-  // order. A leaf the clustering accepted without the test (one point, or the depth guard)
-  // may fall back to its raw normals, so the counts are only known afterwards.
+  // Group normals of the leaves, in leaf order. Most leaves have theirs from the clustering's
+  // test; the others (accepted without the test: one point, or the depth guard; they may fall
+  // back to raw normals) make theirs in fixed chunks of leaves (never derived from the thread
+  // count), into chunk-local arrays. Counts first, then every leaf's normals are copied to
+  // their place.
   auto leaf_ids = [&](uint32_t l) {
     const auto& nd = tree.nodes[tree.leaves[l]];
     return std::span<const uint32_t>(tree.order).subspan(nd.begin, nd.count());
   };
+  std::vector<const KeptGroups::Leaf*> kept_of(nleaves);
   {
     constexpr uint32_t kChunk = 512;
     const uint32_t nchunks = (nleaves + kChunk - 1) / kChunk;
     std::vector<std::vector<Eigen::Vector3d>> chunk_groups(nchunks);
+    std::vector<uint64_t> chunk_offset(nchunks + 1, 0);
     tbb::parallel_for(tbb::blocked_range<uint32_t>(0, nchunks, 1), [&](const auto& r) {
       for (uint32_t c = r.begin(); c != r.end(); ++c) {
         std::vector<Eigen::Vector3d>& buf = chunk_groups[c];
+        uint64_t count = 0;
         for (uint32_t l = c * kChunk; l < std::min(nleaves, (c + 1) * kChunk); ++l) {
-          out.leaves[l].group_begin = uint32_t(buf.size());
           const std::span<const uint32_t> ids = leaf_ids(l);
-          if (const KeptGroups::Leaf* k = kept.find(ids)) {
-            const auto groups = kept.groups(*k);
-            buf.insert(buf.end(), groups.begin(), groups.end());
-          } else {
-            group_normals(ids, points, normals, params, buf);
+          kept_of[l] = kept.find(ids);
+          if (kept_of[l]) {
+            count += kept_of[l]->count;
+            continue;
           }
+          out.leaves[l].group_begin = uint32_t(buf.size());  // in buf, for now
+          group_normals(ids, points, normals, params, buf);
           out.leaves[l].group_end = uint32_t(buf.size());
+          count += out.leaves[l].group_end - out.leaves[l].group_begin;
         }
+        chunk_offset[c + 1] = count;
       }
     });
-    std::vector<uint64_t> chunk_offset(nchunks + 1, 0);
-    for (uint32_t c = 0; c < nchunks; ++c)
-      chunk_offset[c + 1] = chunk_offset[c] + chunk_groups[c].size();
+    for (uint32_t c = 0; c < nchunks; ++c) chunk_offset[c + 1] += chunk_offset[c];
     if (chunk_offset[nchunks] > UINT32_MAX)
       throw UsageError("layout: block too large for 32-bit ids");
     resize_with_huge_pages(out.group_normals, chunk_offset[nchunks]);
     tbb::parallel_for(tbb::blocked_range<uint32_t>(0, nchunks, 1), [&](const auto& r) {
       for (uint32_t c = r.begin(); c != r.end(); ++c) {
-        std::copy(chunk_groups[c].begin(), chunk_groups[c].end(),
-                  out.group_normals.begin() + chunk_offset[c]);
-        std::vector<Eigen::Vector3d>().swap(chunk_groups[c]);
+        uint64_t at = chunk_offset[c];
         for (uint32_t l = c * kChunk; l < std::min(nleaves, (c + 1) * kChunk); ++l) {
-          out.leaves[l].group_begin += uint32_t(chunk_offset[c]);
-          out.leaves[l].group_end += uint32_t(chunk_offset[c]);
+          LeafPatch& lp = out.leaves[l];
+          const auto from = kept_of[l]
+                                ? kept.groups(*kept_of[l])
+                                : std::span<const Eigen::Vector3d>(chunk_groups[c])
+                                      .subspan(lp.group_begin, lp.group_end - lp.group_begin);
+          std::copy(from.begin(), from.end(), out.group_normals.begin() + std::ptrdiff_t(at));
+          lp.group_begin = uint32_t(at);
+          at += from.size();
+          lp.group_end = uint32_t(at);
         }
+        std::vector<Eigen::Vector3d>().swap(chunk_groups[c]);
       }
     });
     out.stats.normal_groups = chunk_offset[nchunks];
   }
+  std::vector<Eigen::Vector3d>().swap(kept.normals);
   tbb::parallel_for(tbb::blocked_range<uint32_t>(0, nleaves, 64), [&](const auto& r) {
     ConeScratch& s = cone_scratch();
     for (uint32_t l = r.begin(); l != r.end(); ++l) {
@@ -452,10 +435,8 @@ PatchLayout build_layout(std::span<const Point> points, const LayoutParams& para
       Eigen::Vector3d c = Eigen::Vector3d::Zero();
       for (uint32_t k = nd.begin; k < nd.end; ++k) c += pos_ord[k];
       lp.centroid = c / double(nd.count());
-      const KeptGroups::Leaf* kept_leaf =
-          kept.find(std::span<const uint32_t>(tree.order).subspan(nd.begin, nd.count()));
-      lp.cone = kept_leaf
-                    ? kept_leaf->cone
+      lp.cone = kept_of[l]
+                    ? kept_of[l]->cone
                     : s.solver.cone(std::span<const Eigen::Vector3d>(out.group_normals)
                                         .subspan(lp.group_begin, lp.group_end - lp.group_begin));
       lp.spacing = spacing_of(tree, lp.node);
