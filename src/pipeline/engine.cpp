@@ -588,9 +588,8 @@ LayoutState load_layout_state(const std::string& dir, const Journal& journal, ui
 
 uint32_t blocks_in_flight(const EngineParams& p) {
   // A block in flight holds its points twice (as read, and in patch order) plus the layout's
-  // own arrays (with the group normals the clustering keeps, up to 24 bytes a point): about
-  // 224 bytes a point.
-  const uint64_t per_block = uint64_t(p.block_points) * 224;
+  // own arrays: about 200 bytes a point.
+  const uint64_t per_block = uint64_t(p.block_points) * 200;
   return static_cast<uint32_t>(std::clamp<uint64_t>(p.memory / 4 / std::max<uint64_t>(1, per_block),
                                                     1, detail::worker_threads() + 1));
 }

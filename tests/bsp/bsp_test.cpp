@@ -173,7 +173,8 @@ bool same_nodes(const BspTree& a, const BspTree& b) {
 // Points handed over in the leaf order of a tree built by the same rule (as a store's blocks
 // are) give that tree again, though its splits are then found without selections: the same
 // nodes, and leaves holding the same points. With coordinates on a coarse lattice many points
-// tie at the medians, which the (coordinate, index) order has to break the same way in both.
+// tie at the medians. (In leaf order the tied points of a split are always in index order, so
+// this does not test the tie check itself; TiesAtTheMedianFollowTheIndexOrder does.)
 TEST(Bsp, PointsInLeafOrderGiveTheSameTree) {
   for (const bool lattice : {false, true}) {
     auto pts = samplers::sample_torus(30000, 1.0, 0.3, 12);
