@@ -1926,20 +1926,39 @@ BlockTree build_blocks(const store::StoreReader& input, const std::string& outpu
   tree.source_store_id = input.store_id();
 
   // Boxes from the output as every consumer decodes it (the store rounds positions again);
-  // inner boxes are unions, children follow their parent in pre-order.
+  // inner boxes are unions, children follow their parent in pre-order. The chunks are
+  // decoded on every worker (one thread took 4 s at 200 M points, with the other core idle);
+  // min and max do not depend on the order in which the workers' boxes are merged.
   store::StoreReader out(output_store);
   tree.store_id = out.store_id();
   if (out.count() != tree.points) throw Error("internal: output store point count differs");
   if (!tree.blocks.empty()) {
-    std::vector<Box3> boxes(tree.blocks.size());
-    size_t b = 0;
-    out.for_each_chunk([&](const store::ChunkView& v) {
-      for (size_t i = 0; i < v.size; ++i) {
-        const uint64_t g = v.first_point + i;
-        while (g >= tree.nodes[tree.blocks[b]].end) ++b;
-        boxes[b].add(v.points[i].p);
-      }
+    std::vector<uint64_t> block_end(tree.blocks.size());
+    for (size_t k = 0; k < block_end.size(); ++k) block_end[k] = tree.nodes[tree.blocks[k]].end;
+    struct Local {
+      std::vector<Box3> boxes;
+      std::vector<Point> pts;
+    };
+    tbb::enumerable_thread_specific<Local> locals([&] {
+      return Local{std::vector<Box3>(block_end.size()), {}};
     });
+    tbb::task_arena arena(int(std::max<uint32_t>(1, budget.workers)));
+    arena.execute([&] {
+      tbb::parallel_for(uint64_t(0), out.chunk_count(), [&](uint64_t c) {
+        Local& l = locals.local();
+        out.decode_chunk(c, l.pts);
+        const uint64_t first = out.chunk_info(c).first_point;
+        size_t b =
+            size_t(std::upper_bound(block_end.begin(), block_end.end(), first) - block_end.begin());
+        for (size_t i = 0; i < l.pts.size(); ++i) {
+          while (first + i >= block_end[b]) ++b;
+          l.boxes[b].add(l.pts[i].p);
+        }
+      });
+    });
+    std::vector<Box3> boxes(block_end.size());
+    for (const Local& l : locals)
+      for (size_t k = 0; k < boxes.size(); ++k) boxes[k].add(l.boxes[k]);
     st.bytes_read += out.compressed_bytes();
     points_read += out.count();
     for (size_t k = 0; k < boxes.size(); ++k) tree.nodes[tree.blocks[k]].box = boxes[k];
