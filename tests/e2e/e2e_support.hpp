@@ -13,6 +13,7 @@
 #include <string>
 #include <vector>
 
+#include "passed_temp_dirs.hpp"
 #include "specstream/io/point_stream.hpp"
 
 namespace e2e {
@@ -63,7 +64,7 @@ inline std::filesystem::path temp_dir(const std::string& name) {
            ("specstream-e2e-" + name + "-" + std::to_string(getpid()));
   std::filesystem::remove_all(d);
   std::filesystem::create_directories(d);
-  return d;
+  return specstream::test_support::remove_if_passed(d);
 }
 
 inline std::vector<specstream::Point> read_all(const std::string& path) {

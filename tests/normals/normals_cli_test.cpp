@@ -105,7 +105,8 @@ TEST(NormalsCli, ImportEstimatesNormalsOutOfCoreWhateverTheBudget) {
   int run = 0;
   for (const char* opts : {"--threads 1 import", "--threads 2 import"})
     for (const char* mem : {"24MiB", "1GiB"}) {
-      const std::string st = (dir / ("s" + std::to_string(run++) + ".store")).string();
+      // (std::string("s") + ...: GCC 12 warns falsely (-Wrestrict) on "s" + std::to_string.)
+      const std::string st = (dir / (std::string("s") + std::to_string(run++) + ".store")).string();
       auto r = e2e::run(std::string(opts) + " " + raw + " --store " + st +
                         " --estimate-normals --block-points 2048 --memory " + mem);
       ASSERT_EQ(r.exit_code, 0) << r.output;

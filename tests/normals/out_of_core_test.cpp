@@ -16,6 +16,7 @@
 #include <random>
 #include <sstream>
 
+#include "passed_temp_dirs.hpp"
 #include "specstream/bsp/out_of_core.hpp"
 #include "specstream/core/error.hpp"
 #include "specstream/normals/normals.hpp"
@@ -33,7 +34,7 @@ fs::path temp_dir(const std::string& name) {
                      ("specstream-ooc-normals-" + name + "-" + std::to_string(::getpid()));
   fs::remove_all(d);
   fs::create_directories(d);
-  return d;
+  return test_support::remove_if_passed(d);
 }
 
 std::vector<Point> generated(synth::Shape shape, uint64_t n, double noise, uint64_t seed = 1) {
