@@ -1072,15 +1072,28 @@ FilterReport phase_filter(Ctx& c, const std::string& output, const spectral::Fil
         out->points = buffers.take();
         out->points.clear();
         out->pool = &buffers;
-        // (The patch's record is read only when its surface is not cached.)
+        // (The patch's record is read only when its surface is not cached.) The patches in
+        // flight are mostly neighbours of one another, so a surface this one needs is often
+        // being made by another thread: it is waited for last, after every surface this
+        // thread can make or find meanwhile (waiting first left a core idle for 7 % of the
+        // phase at 200 M points).
         auto home = surfaces.get(
             id, id, [&] { return make_surface(id); }, asked_by, surface_bytes);
         out->sda_rms = home->sda_rms;
         std::vector<std::shared_ptr<const Surface>> nbs;
-        nbs.reserve(home->neighbours.size());
-        for (uint32_t nb : home->neighbours)
+        const std::vector<uint32_t>& nb_ids = home->neighbours;
+        nbs.reserve(nb_ids.size());
+        bool deferred = false;
+        for (uint32_t nb : nb_ids) {
           nbs.push_back(surfaces.get(
-              nb, id, [&] { return make_surface(nb); }, asked_by, surface_bytes));
+              nb, id, [&] { return make_surface(nb); }, asked_by, surface_bytes, false));
+          deferred |= !nbs.back();
+        }
+        if (deferred)
+          for (size_t k = 0; k < nb_ids.size(); ++k)
+            if (!nbs[k])
+              nbs[k] = surfaces.get(
+                  nb_ids[k], id, [&] { return make_surface(nb_ids[k]); }, asked_by, surface_bytes);
         auto t0 = Clock::now();
         const auto& ranges = home->interior_ranges;
         for (const auto& range : ranges) read_range(pts, range.begin, range.count, out->points);

@@ -195,14 +195,17 @@ class NextUseCache {
   explicit NextUseCache(uint64_t capacity) : capacity_(capacity) {}
 
   // `now`: the id of the patch asking. make() -> Ptr; uses_of(value) -> the ascending ids of the
-  // patches that ask for it; size_of(value) -> its bytes.
+  // patches that ask for it; size_of(value) -> its bytes. With `wait` false, a value another
+  // thread is making is not waited for: null is returned (the caller asks again later).
   template <class Make, class Uses, class Size>
-  Ptr get(uint32_t key, uint32_t now, Make&& make, Uses&& uses_of, Size&& size_of) {
+  Ptr get(uint32_t key, uint32_t now, Make&& make, Uses&& uses_of, Size&& size_of,
+          bool wait = true) {
     std::unique_lock lock(mutex_);
     auto it = map_.find(key);
     if (it != map_.end()) {
       Entry& e = it->second;
       if (!e.value) {  // being made by another thread
+        if (!wait) return nullptr;
         std::shared_future<Ptr> f = e.pending;
         lock.unlock();
         return f.get();

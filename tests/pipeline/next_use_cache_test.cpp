@@ -1,8 +1,8 @@
 // The filter's and the job resampler's surface cache (pipeline/engine_internal.hpp): what it
 // returns is what make() made for that key; evicting by next use makes each value once where a
 // cache of the same size evicting by last use makes many again; a value being made is waited
-// for, not made twice; a failed make reaches every waiter and can be retried. And the masks of
-// the neighbours covering each interior point.
+// for, not made twice (or, asked without waiting, skipped); a failed make reaches every waiter and
+// can be retried. And the masks of the neighbours covering each interior point.
 #include <gtest/gtest.h>
 
 #include <algorithm>
@@ -136,6 +136,34 @@ TEST(NextUseCache, AValueBeingMadeIsWaitedForNotMadeTwice) {
   EXPECT_EQ(makes.load(), 1);
   EXPECT_EQ(a.get(), b.get());
   EXPECT_EQ(cache.made(), 1u);
+}
+
+// Without waiting, a value being made comes back null (and is not made a second time); one
+// already made comes back as it is, and an absent one is made.
+TEST(NextUseCache, AskingWithoutWaitingSkipsAValueBeingMade) {
+  NextUseCache<Value> cache(100);
+  std::atomic<int> makes{0};
+  auto slow = [&] {
+    ++makes;
+    std::this_thread::sleep_for(std::chrono::milliseconds(200));
+    return std::make_shared<const Value>(Value{7, {7, 8}});
+  };
+  auto quick = [&] {
+    ++makes;
+    return std::make_shared<const Value>(Value{9, {8, 9}});
+  };
+  std::shared_ptr<const Value> a;
+  std::thread t1([&] { a = cache.get(7, 7, slow, asked_by, one_unit); });
+  std::this_thread::sleep_for(std::chrono::milliseconds(50));
+  EXPECT_EQ(cache.get(7, 8, slow, asked_by, one_unit, false), nullptr);
+  const auto nine = cache.get(9, 8, quick, asked_by, one_unit, false);
+  ASSERT_NE(nine, nullptr);
+  EXPECT_EQ(nine->key, 9u);
+  t1.join();
+  const auto seven = cache.get(7, 8, slow, asked_by, one_unit, false);
+  EXPECT_EQ(seven.get(), a.get());
+  EXPECT_EQ(makes.load(), 2);
+  EXPECT_EQ(cache.made(), 2u);
 }
 
 TEST(NextUseCache, AFailedMakeReachesTheWaiterAndCanBeRetried) {
