@@ -14,6 +14,7 @@
 #include <functional>
 #include <random>
 
+#include "passed_temp_dirs.hpp"
 #include "specstream/core/error.hpp"
 #include "specstream/core/file_io.hpp"
 #include "specstream/io/point_stream.hpp"
@@ -27,7 +28,7 @@ fs::path temp_dir() {
   static fs::path dir = [] {
     fs::path d = fs::temp_directory_path() / ("specstream_io_test." + std::to_string(::getpid()));
     fs::create_directories(d);
-    return d;
+    return specstream::test_support::remove_if_passed(d);
   }();
   return dir;
 }

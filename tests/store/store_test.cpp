@@ -18,6 +18,7 @@
 #include <random>
 #include <set>
 
+#include "passed_temp_dirs.hpp"
 #include "specstream/core/error.hpp"
 #include "specstream/core/file_io.hpp"
 #include "specstream/store/store.hpp"
@@ -38,6 +39,7 @@ std::string temp_root() {
             .string();
     fs::remove_all(r);
     fs::create_directories(r);
+    specstream::test_support::remove_if_passed(r);
     return r;
   }();
   return root;
