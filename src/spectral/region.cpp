@@ -120,7 +120,11 @@ Region parse_region(const std::string& text_in) {
     fail(text, "unknown shape '" + name + "' (sphere or box)");
   }
   std::string t = name + ":";
-  for (size_t i = 0; i < nums.size(); ++i) t += (i ? "," : "") + fmt(nums[i]);
+  for (size_t i = 0; i < nums.size(); ++i) {
+    // (Appended in two steps: GCC 12 warns falsely (-Wrestrict) on `const char* + string`.)
+    if (i) t += ',';
+    t += fmt(nums[i]);
+  }
   t += ",edge=" + fmt(r.edge) + (r.edge_relative ? "s" : "");
   r.text = t;
   return r;
