@@ -1,14 +1,20 @@
-// A test process's scratch directory: memory-backed (/dev/shm) when there is one, named after
-// the process id, emptied when made and removed with everything in it when the process exits
-// normally. (ctest runs every test in a process of its own, so a directory left behind by each
-// adds up: gigabytes of /dev/shm after a few runs of the suite.)
+// A test process's scratch directories. (ctest runs every test in a process of its own, so a
+// directory left behind by each adds up: gigabytes of /dev/shm, hundreds of directories in
+// /tmp, after a few runs of the suite.)
+// - ProcessTempDir: memory-backed (/dev/shm) when there is one, named after the process id,
+//   emptied when made and removed with everything in it when the process exits normally.
+// - remove_if_passed(dir): a directory the test made itself, removed when the process exits if
+//   every test it ran passed (a failed test's files are kept to look at).
 #pragma once
 
 #include <unistd.h>
 
+#include <gtest/gtest.h>
+
 #include <filesystem>
 #include <string>
 #include <system_error>
+#include <vector>
 
 namespace specstream::test_support {
 
@@ -40,5 +46,33 @@ class ProcessTempDir {
   pid_t owner_;
   std::string path_;
 };
+
+// The directories remove_if_passed registered. Made on first use, inside a test, so after
+// gtest's UnitTest and destroyed before it.
+class PassedTempDirs {
+ public:
+  static PassedTempDirs& instance() {
+    static PassedTempDirs dirs;
+    return dirs;
+  }
+  void add(const std::filesystem::path& d) { dirs_.push_back(d); }
+  ~PassedTempDirs() {
+    // A forked child never removes its parent's directories.
+    if (::getpid() != owner_ || !::testing::UnitTest::GetInstance()->Passed()) return;
+    std::error_code ec;
+    for (const auto& d : dirs_) std::filesystem::remove_all(d, ec);
+  }
+
+ private:
+  PassedTempDirs() : owner_(::getpid()) {}
+  pid_t owner_;
+  std::vector<std::filesystem::path> dirs_;
+};
+
+// Registers `d` for removal at exit (if the tests passed) and returns it.
+inline const std::filesystem::path& remove_if_passed(const std::filesystem::path& d) {
+  PassedTempDirs::instance().add(d);
+  return d;
+}
 
 }  // namespace specstream::test_support

@@ -13,7 +13,7 @@
 #include <string>
 #include <vector>
 
-#include "passed_temp_dirs.hpp"
+#include "process_temp_dir.hpp"
 #include "specstream/io/point_stream.hpp"
 
 namespace e2e {

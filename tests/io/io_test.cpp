@@ -14,7 +14,7 @@
 #include <functional>
 #include <random>
 
-#include "passed_temp_dirs.hpp"
+#include "process_temp_dir.hpp"
 #include "specstream/core/error.hpp"
 #include "specstream/core/file_io.hpp"
 #include "specstream/io/point_stream.hpp"

@@ -16,7 +16,7 @@
 #include <random>
 #include <sstream>
 
-#include "passed_temp_dirs.hpp"
+#include "process_temp_dir.hpp"
 #include "specstream/bsp/out_of_core.hpp"
 #include "specstream/core/error.hpp"
 #include "specstream/normals/normals.hpp"

@@ -8,6 +8,7 @@
 #include <algorithm>
 #include <atomic>
 #include <chrono>
+#include <future>
 #include <list>
 #include <memory>
 #include <random>
@@ -143,9 +144,14 @@ TEST(NextUseCache, AValueBeingMadeIsWaitedForNotMadeTwice) {
 TEST(NextUseCache, AskingWithoutWaitingSkipsAValueBeingMade) {
   NextUseCache<Value> cache(100);
   std::atomic<int> makes{0};
-  auto slow = [&] {
+  // The make of key 7 stays in progress until released, so the asks below find it being made
+  // whatever the scheduling.
+  std::promise<void> started, release;
+  std::shared_future<void> released = release.get_future().share();
+  auto held = [&] {
     ++makes;
-    std::this_thread::sleep_for(std::chrono::milliseconds(200));
+    started.set_value();
+    released.wait();
     return std::make_shared<const Value>(Value{7, {7, 8}});
   };
   auto quick = [&] {
@@ -153,14 +159,21 @@ TEST(NextUseCache, AskingWithoutWaitingSkipsAValueBeingMade) {
     return std::make_shared<const Value>(Value{9, {8, 9}});
   };
   std::shared_ptr<const Value> a;
-  std::thread t1([&] { a = cache.get(7, 7, slow, asked_by, one_unit); });
-  std::this_thread::sleep_for(std::chrono::milliseconds(50));
-  EXPECT_EQ(cache.get(7, 8, slow, asked_by, one_unit, false), nullptr);
+  std::thread t1([&] { a = cache.get(7, 7, held, asked_by, one_unit); });
+  started.get_future().wait();
+  // (Asked from another thread, so that a call that did wait fails the test instead of
+  // hanging it.)
+  auto skipped = std::async(std::launch::async,
+                            [&] { return cache.get(7, 8, held, asked_by, one_unit, false); });
+  const bool returned = skipped.wait_for(std::chrono::seconds(10)) == std::future_status::ready;
+  EXPECT_TRUE(returned) << "the ask without waiting waited for the value being made";
   const auto nine = cache.get(9, 8, quick, asked_by, one_unit, false);
+  release.set_value();
+  t1.join();
+  EXPECT_EQ(skipped.get(), nullptr);
   ASSERT_NE(nine, nullptr);
   EXPECT_EQ(nine->key, 9u);
-  t1.join();
-  const auto seven = cache.get(7, 8, slow, asked_by, one_unit, false);
+  const auto seven = cache.get(7, 8, held, asked_by, one_unit, false);
   EXPECT_EQ(seven.get(), a.get());
   EXPECT_EQ(makes.load(), 2);
   EXPECT_EQ(cache.made(), 2u);

@@ -18,7 +18,7 @@
 #include <random>
 #include <set>
 
-#include "passed_temp_dirs.hpp"
+#include "process_temp_dir.hpp"
 #include "specstream/core/error.hpp"
 #include "specstream/core/file_io.hpp"
 #include "specstream/store/store.hpp"
