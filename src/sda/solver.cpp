@@ -97,6 +97,31 @@ void SdaSolver::fit(std::span<const Eigen::Vector3d> uvh, HeightGrid& grid) {
       const bool rows_inside = J >= 1 && 2 * J + 2 < F.nv;
       for (int I = 0; I < C.nu; ++I) {
         double w = 0, wh = 0;
+        if (rows_inside && I >= 1 && 2 * I + 2 + 6 < F.nu) {
+          // Four interior cells at once, each summing its taps in the order of the one-cell
+          // loop below (the same bits): the four sums are independent chains of additions, so
+          // they overlap in the pipeline where one cell's 16 dependent additions cannot.
+          const double* fw0 = F.w.data() + size_t(2 * J - 1) * F.nu + (2 * I - 1);
+          const double* fh0 = F.wh.data() + size_t(2 * J - 1) * F.nu + (2 * I - 1);
+          double w4[4] = {0, 0, 0, 0}, wh4[4] = {0, 0, 0, 0};
+          for (int b = 0; b < 4; ++b) {
+            const double* fw = fw0 + size_t(b) * F.nu;
+            const double* fh = fh0 + size_t(b) * F.nu;
+            for (int a = 0; a < 4; ++a) {
+              for (int q = 0; q < 4; ++q) {
+                const double t = kPullTap[a] * kPullTap[b] * std::min(fw[2 * q + a], 1.0);
+                w4[q] += t;
+                wh4[q] += t * fh[2 * q + a];
+              }
+            }
+          }
+          for (int q = 0; q < 4; ++q) {
+            C.w[size_t(J) * C.nu + I + q] = w4[q];
+            C.wh[size_t(J) * C.nu + I + q] = wh4[q];
+          }
+          I += 3;
+          continue;
+        }
         if (rows_inside && I >= 1 && 2 * I + 2 < F.nu) {
           // Every tap is a node, and no tap needs the hole test: a hole (w == 0, wh == +-0)
           // adds a zero to both sums, which leaves them unchanged (neither can be -0, as both
@@ -143,20 +168,29 @@ void SdaSolver::fit(std::span<const Eigen::Vector3d> uvh, HeightGrid& grid) {
   for (int r = top - 1; r >= 0; --r) {
     Level& F = levels_[r];
     const Level& C = levels_[r + 1];
+    push_i0_.resize(size_t(F.nu));
+    push_i1_.resize(size_t(F.nu));
+    push_fx_.resize(size_t(F.nu));
+    for (int i = 0; i < F.nu; ++i) {
+      const double cx = std::clamp((i + 0.5) * 0.5 - 0.5, 0.0, double(C.nu - 1));
+      const int I0 = std::min(int(cx), std::max(C.nu - 2, 0));
+      push_i0_[i] = I0;
+      push_i1_[i] = std::min(I0 + 1, C.nu - 1);
+      push_fx_[i] = cx - I0;
+    }
     for (int j = 0; j < F.nv; ++j) {
       // Fine node j sits at coarse continuous index (j + 0.5) / 2 - 0.5.
       const double cy = std::clamp((j + 0.5) * 0.5 - 0.5, 0.0, double(C.nv - 1));
       const int J0 = std::min(int(cy), std::max(C.nv - 2, 0));
       const int J1 = std::min(J0 + 1, C.nv - 1);
       const double fy = cy - J0;
+      const double* c0 = C.wh.data() + size_t(J0) * C.nu;
+      const double* c1 = C.wh.data() + size_t(J1) * C.nu;
       for (int i = 0; i < F.nu; ++i) {
-        const double cx = std::clamp((i + 0.5) * 0.5 - 0.5, 0.0, double(C.nu - 1));
-        const int I0 = std::min(int(cx), std::max(C.nu - 2, 0));
-        const int I1 = std::min(I0 + 1, C.nu - 1);
-        const double fx = cx - I0;
-        const double* ch = C.wh.data();
-        const double a = ch[size_t(J0) * C.nu + I0] * (1 - fx) + ch[size_t(J0) * C.nu + I1] * fx;
-        const double b = ch[size_t(J1) * C.nu + I0] * (1 - fx) + ch[size_t(J1) * C.nu + I1] * fx;
+        const int I0 = push_i0_[i], I1 = push_i1_[i];
+        const double fx = push_fx_[i];
+        const double a = c0[I0] * (1 - fx) + c0[I1] * fx;
+        const double b = c1[I0] * (1 - fx) + c1[I1] * fx;
         const double coarse = a * (1 - fy) + b * fy;
         const size_t k = size_t(j) * F.nu + i;
         const double w = std::min(F.w[k], 1.0);

@@ -3,14 +3,18 @@
 
 #include <gtest/gtest.h>
 
+#include <algorithm>
 #include <atomic>
 #include <cmath>
 #include <cstdio>
 #include <cstdlib>
+#include <cstring>
 #include <new>
 #include <numbers>
 #include <random>
 #include <thread>
+#include <tuple>
+#include <vector>
 
 #pragma GCC diagnostic ignored "-Wmismatched-new-delete"
 // Counting allocator: lets the tests prove that a warmed-up SdaSolver::fit allocates nothing.
@@ -382,4 +386,121 @@ TEST(Sda, WarmFitAllocatesNothingAndIsDeterministic) {
   t2.join();
   EXPECT_EQ(a, first);
   EXPECT_EQ(b, first);
+}
+
+namespace {
+
+// The splat / pull / push approximation as plainly stated (every tap bounds- and hole-tested,
+// every push weight computed where it is used): the solver's faster loops must give its bits.
+std::vector<float> plain_sda(const std::vector<Vector3d>& samples, const HeightGrid& geometry) {
+  struct Level {
+    int nu, nv;
+    std::vector<double> w, wh;
+  };
+  std::vector<Level> L;
+  for (int a = geometry.nu, b = geometry.nv;; a = (a + 1) / 2, b = (b + 1) / 2) {
+    L.push_back(
+        {a, b, std::vector<double>(size_t(a) * b, 0.0), std::vector<double>(size_t(a) * b, 0.0)});
+    if (a == 1 && b == 1) break;
+  }
+  const int nu = geometry.nu, nv = geometry.nv;
+  for (const Vector3d& s : samples) {
+    int i, j;
+    double fx, fy;
+    HeightGrid::locate(s.x(), geometry.u0, geometry.inv_du, nu, i, fx);
+    HeightGrid::locate(s.y(), geometry.v0, geometry.inv_dv, nv, j, fy);
+    const int i1 = std::min(i + 1, nu - 1), j1 = std::min(j + 1, nv - 1);
+    const double w[4] = {(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy};
+    const size_t k[4] = {size_t(j) * nu + i, size_t(j) * nu + i1, size_t(j1) * nu + i,
+                         size_t(j1) * nu + i1};
+    for (int q = 0; q < 4; ++q) {
+      L[0].w[k[q]] += w[q];
+      L[0].wh[k[q]] += w[q] * s.z();
+    }
+  }
+  auto normalise = [](Level& l) {
+    bool holes = false;
+    for (size_t k = 0; k < l.w.size(); ++k) {
+      if (l.w[k] > 0)
+        l.wh[k] /= l.w[k];
+      else
+        holes = true;
+    }
+    return holes;
+  };
+  const double tap[4] = {0.25, 0.75, 0.75, 0.25};
+  size_t top = 0;
+  for (bool holes = normalise(L[0]); holes && top + 1 < L.size(); holes = normalise(L[++top])) {
+    const Level& F = L[top];
+    Level& C = L[top + 1];
+    for (int J = 0; J < C.nv; ++J)
+      for (int I = 0; I < C.nu; ++I) {
+        double w = 0, wh = 0;
+        for (int b = 0; b < 4; ++b)
+          for (int a = 0; a < 4; ++a) {
+            const int i = 2 * I - 1 + a, j = 2 * J - 1 + b;
+            if (i < 0 || i >= F.nu || j < 0 || j >= F.nv) continue;
+            const size_t k = size_t(j) * F.nu + i;
+            const double fw = std::min(F.w[k], 1.0);
+            if (fw <= 0) continue;
+            const double t = tap[a] * tap[b] * fw;
+            w += t;
+            wh += t * F.wh[k];
+          }
+        C.w[size_t(J) * C.nu + I] = w;
+        C.wh[size_t(J) * C.nu + I] = wh;
+      }
+  }
+  for (size_t r = top; r-- > 0;) {
+    Level& F = L[r];
+    const Level& C = L[r + 1];
+    for (int j = 0; j < F.nv; ++j)
+      for (int i = 0; i < F.nu; ++i) {
+        const double cy = std::clamp((j + 0.5) * 0.5 - 0.5, 0.0, double(C.nv - 1));
+        const int J0 = std::min(int(cy), std::max(C.nv - 2, 0)), J1 = std::min(J0 + 1, C.nv - 1);
+        const double cx = std::clamp((i + 0.5) * 0.5 - 0.5, 0.0, double(C.nu - 1));
+        const int I0 = std::min(int(cx), std::max(C.nu - 2, 0)), I1 = std::min(I0 + 1, C.nu - 1);
+        const double fx = cx - I0, fy = cy - J0;
+        auto ch = [&](int I, int J) { return C.wh[size_t(J) * C.nu + I]; };
+        const double a = ch(I0, J0) * (1 - fx) + ch(I1, J0) * fx;
+        const double b = ch(I0, J1) * (1 - fx) + ch(I1, J1) * fx;
+        const double coarse = a * (1 - fy) + b * fy;
+        const size_t k = size_t(j) * F.nu + i;
+        const double w = std::min(F.w[k], 1.0);
+        F.wh[k] = w > 0 ? w * F.wh[k] + (1 - w) * coarse : coarse;
+      }
+  }
+  return std::vector<float>(L[0].wh.begin(), L[0].wh.end());
+}
+
+}  // namespace
+
+TEST(Sda, GivesTheBitsOfThePlainStatementOfSplatPullPush) {
+  std::mt19937_64 rng(23);
+  std::uniform_real_distribution<double> U(0, 1);
+  SdaSolver solver;
+  int grids = 0;
+  // Sparse to dense (pull levels from one to many), odd and even sizes, thin grids, and one
+  // a patch of the benchmark has (120 x 112 for about 14,000 samples).
+  for (auto [nu, nv, n] : {std::tuple{120, 112, 14000}, std::tuple{120, 112, 1500},
+                           std::tuple{37, 23, 5}, std::tuple{37, 23, 900}, std::tuple{13, 11, 60},
+                           std::tuple{129, 3, 40}, std::tuple{3, 97, 40}, std::tuple{2, 2, 1},
+                           std::tuple{64, 64, 64}, std::tuple{255, 17, 3000}}) {
+    std::vector<Vector3d> s;
+    for (int k = 0; k < n; ++k) {
+      const double u = U(rng), v = U(rng);
+      s.emplace_back(u, v, sinusoid(u, v) + 0.01 * U(rng));
+    }
+    HeightGrid g;
+    g.set_geometry({0, 0, 1, 1}, {nu, nv});
+    solver.fit(s, g);
+    const std::vector<float> want = plain_sda(s, g);
+    ASSERT_EQ(g.h.size(), want.size());
+    size_t differ = 0;
+    for (size_t k = 0; k < want.size(); ++k)
+      differ += std::memcmp(&g.h[k], &want[k], sizeof(float)) != 0;
+    EXPECT_EQ(differ, 0u) << nu << " x " << nv << ", " << n << " samples";
+    ++grids;
+  }
+  EXPECT_EQ(grids, 10);
 }

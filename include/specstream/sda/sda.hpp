@@ -179,6 +179,10 @@ class SdaSolver {
   };
   std::vector<Level> levels_;
   int levels_used_ = 0;
+  // The push's coarse columns and weight for each fine column of a level (the same for every
+  // row, so found once per level).
+  std::vector<int> push_i0_, push_i1_;
+  std::vector<double> push_fx_;
 };
 
 }  // namespace specstream::sda
