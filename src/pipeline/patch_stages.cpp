@@ -101,15 +101,23 @@ void fit_patch_ranges(std::span<const Point> interior, const geom::NormalCone& c
   h_hi += margin;
   overlap.clear();
   uint32_t k = 0;
+  // (frame.to_local one coordinate at a time, each tested as soon as it is known: most
+  // candidates fall outside the box on u or v.)
+  const sda::PatchFrame& f = out.frame;
+  const sda::Rect2& ext = out.extended;
   for (const std::span<const Point> range : candidates)
     for (const Point& c : range) {
-      const Eigen::Vector3d local = out.frame.to_local(pos(c));
-      if (out.extended.contains(local.x(), local.y()) && local.z() >= h_lo &&
-          local.z() <= h_hi && nrm(c).dot(out.frame.axis_n) >= cos_limit) {
-        overlap.push_back(k);
-        s.uvh.push_back(local);
+      const uint32_t at = k++;
+      const Eigen::Vector3d d = pos(c) - f.origin;
+      const double u = d.dot(f.axis_u);
+      if (!(u >= ext.u0 && u <= ext.u1)) continue;
+      const double v = d.dot(f.axis_v);
+      if (!(v >= ext.v0 && v <= ext.v1)) continue;
+      const double h = d.dot(f.axis_n);
+      if (h >= h_lo && h <= h_hi && nrm(c).dot(f.axis_n) >= cos_limit) {
+        overlap.push_back(at);
+        s.uvh.emplace_back(u, v, h);
       }
-      ++k;
     }
   out.overlap_points = static_cast<uint32_t>(overlap.size());
   sda::GridSize size =
