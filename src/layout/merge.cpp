@@ -154,6 +154,7 @@ class Merger {
     sole_.resize(n);
     leaf_centre_.resize(n);
     leaf_radius_.resize(n);
+    centre_.resize(n);
     tbb::parallel_for(tbb::blocked_range<uint32_t>(0, n, 64), [&](const auto& r) {
       Scratch& s = scratch();
       for (uint32_t l = r.begin(); l != r.end(); ++l) {
@@ -162,6 +163,7 @@ class Merger {
         ps.count = lp.end - lp.begin;
         for (uint32_t k = lp.begin; k < lp.end; ++k) ps.sum += in_.positions_in_order[k];
         ps.centre = ps.sum / double(ps.count);
+        centre_[l] = ps.centre;
         ps.box = lp.box;
         const auto normals = group_normals_of(l);
         const geom::Ball ball = s.solver.solve(normals);
@@ -294,8 +296,9 @@ class Merger {
       }
       const std::vector<uint32_t>& nbs = live;
       around.assign(nbs.size(), Evaluation{});
+      const double spring_a = spring_energy(e.a);
       auto eval_range = [&](size_t lo2, size_t hi2) {
-        for (size_t i = lo2; i < hi2; ++i) around[i] = evaluate(e.a, nbs[i]);
+        for (size_t i = lo2; i < hi2; ++i) around[i] = evaluate(e.a, nbs[i], &spring_a);
       };
       if (nbs.size() > 4 && st_[e.a].count > 1000) {
         tbb::parallel_for(tbb::blocked_range<size_t>(0, nbs.size(), 2),
@@ -338,7 +341,8 @@ class Merger {
 
   double spring_energy(uint32_t p) const {
     double e = 0;
-    for (uint32_t k : nb_[p]) e += (st_[p].centre - st_[k].centre).norm();
+    const Eigen::Vector3d c = centre_[p];
+    for (uint32_t k : nb_[p]) e += (c - centre_[k]).norm();
     return e;
   }
 
@@ -367,7 +371,8 @@ class Merger {
     return violator;
   }
 
-  Evaluation evaluate(uint32_t i, uint32_t j) const {
+  // `spring_i`, when given, is spring_energy(i) (the same for every pair of i's).
+  Evaluation evaluate(uint32_t i, uint32_t j, const double* spring_i = nullptr) const {
     Evaluation ev;
     const PatchState& P = st_[i];
     const PatchState& Q = st_[j];
@@ -440,10 +445,10 @@ class Merger {
           ++y;
         }
         if (k == i || k == j) continue;
-        e_union += (cu - st_[k].centre).norm();
+        e_union += (cu - centre_[k]).norm();
       }
     }
-    const double e_sep = spring_energy(i) + spring_energy(j);
+    const double e_sep = (spring_i ? *spring_i : spring_energy(i)) + spring_energy(j);
     const double phi_reg = e_union / std::max(e_sep, 1e-300);
     ev.phi = phi_size * phi_nc * phi_b * phi_reg;
     ev.ok = true;
@@ -530,6 +535,7 @@ class Merger {
     A.count += B.count;
     A.sum += B.sum;
     A.centre = A.sum / double(A.count);
+    centre_[i] = A.centre;
     A.box.add(B.box);
     A.half = ev.half;
     A.support = ev.support;
@@ -546,6 +552,9 @@ class Merger {
   std::vector<std::vector<uint32_t>> leaves_, nb_;
   std::vector<std::vector<uint32_t>> dead_;  // per patch: patches known infeasible with it
   std::vector<uint32_t> leaf_patch_, outside_, sole_, block_;
+  // Per patch: its centre, as st_[p].centre, packed (the Phi terms read the centres of
+  // every neighbour of a pair: one cache line of PatchState each before).
+  std::vector<Eigen::Vector3d> centre_;
   std::vector<Eigen::Vector3d> leaf_centre_;  // per leaf: ball of its normals (centre,
   std::vector<double> leaf_radius_;           // radius bound)
   // Scratch of apply_merge. Each phase-1 block runs serially in one task, but blocks run
