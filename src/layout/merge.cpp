@@ -47,8 +47,7 @@ struct PatchState {
   uint32_t count = 0;
   uint32_t version = 0;
   bool alive = true;
-  Eigen::Vector3d sum = Eigen::Vector3d::Zero();
-  Eigen::Vector3d centre = Eigen::Vector3d::Zero();
+  Eigen::Vector3d sum = Eigen::Vector3d::Zero();  // of its points (centre: Merger::centre_)
   Box3 box;
   double half = 0;  // cone half-angle (support-based, exact)
   Support support = kNoSupport;
@@ -162,8 +161,7 @@ class Merger {
         PatchState& ps = st_[l];
         ps.count = lp.end - lp.begin;
         for (uint32_t k = lp.begin; k < lp.end; ++k) ps.sum += in_.positions_in_order[k];
-        ps.centre = ps.sum / double(ps.count);
-        centre_[l] = ps.centre;
+        centre_[l] = ps.sum / double(ps.count);
         ps.box = lp.box;
         const auto normals = group_normals_of(l);
         const geom::Ball ball = s.solver.solve(normals);
@@ -534,8 +532,7 @@ class Merger {
     PatchState& B = st_[j];
     A.count += B.count;
     A.sum += B.sum;
-    A.centre = A.sum / double(A.count);
-    centre_[i] = A.centre;
+    centre_[i] = A.sum / double(A.count);
     A.box.add(B.box);
     A.half = ev.half;
     A.support = ev.support;
@@ -552,8 +549,8 @@ class Merger {
   std::vector<std::vector<uint32_t>> leaves_, nb_;
   std::vector<std::vector<uint32_t>> dead_;  // per patch: patches known infeasible with it
   std::vector<uint32_t> leaf_patch_, outside_, sole_, block_;
-  // Per patch: its centre, as st_[p].centre, packed (the Phi terms read the centres of
-  // every neighbour of a pair: one cache line of PatchState each before).
+  // Per patch: the mean of its points, packed apart from PatchState (the Phi terms read the
+  // centres of every neighbour of a pair: one cache line of PatchState each when it was there).
   std::vector<Eigen::Vector3d> centre_;
   std::vector<Eigen::Vector3d> leaf_centre_;  // per leaf: ball of its normals (centre,
   std::vector<double> leaf_radius_;           // radius bound)
