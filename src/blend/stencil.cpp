@@ -1,5 +1,7 @@
 #include "stencil.hpp"
 
+#include "lanes.hpp"
+
 #include <algorithm>
 #include <cstdint>
 
@@ -22,44 +24,6 @@ inline PositionContribution evaluate_position(const PatchSurface& s, const Eigen
   if (c.weight > 0)
     c.position = s.frame.to_world(uvh.x(), uvh.y(), s.height.sample(uvh.x(), uvh.y()));
   return c;
-}
-
-// Four lanes of doubles (and of the int32 node indices). GCC's vector extensions: element-wise
-// IEEE operations, lowered to the vector width of the function's target (AVX2 or SSE2).
-typedef double V4 __attribute__((vector_size(32)));
-typedef int32_t V4i __attribute__((vector_size(16)));
-
-// HeightGrid::sample (no slopes) on four (u, v) pairs, each lane as HeightGrid::locate and
-// sample compute it. Requires nu, nv >= 2 (then i + 1 and j + 1 are always nodes). (Vectors
-// pass by reference: by value, 32-byte vectors would need AVX in the baseline function's ABI.)
-__attribute__((always_inline)) inline void sample4(const sda::HeightGrid& g, const V4& u,
-                                                   const V4& v, V4& out) {
-  const V4 zero = {0, 0, 0, 0};
-  V4 x = (u - g.u0) * g.inv_du - 0.5;
-  x = x > zero ? x : zero;  // also catches NaN
-  const V4 xmax = zero + double(g.nu - 1);
-  x = x > xmax ? xmax : x;
-  V4 y = (v - g.v0) * g.inv_dv - 0.5;
-  y = y > zero ? y : zero;
-  const V4 ymax = zero + double(g.nv - 1);
-  y = y > ymax ? ymax : y;
-  V4i i = __builtin_convertvector(x, V4i), j = __builtin_convertvector(y, V4i);
-  const V4i ilim = V4i{0, 0, 0, 0} + (g.nu - 2), jlim = V4i{0, 0, 0, 0} + (g.nv - 2);
-  i = i < ilim ? i : ilim;
-  j = j < jlim ? j : jlim;
-  const V4 fx = x - __builtin_convertvector(i, V4), fy = y - __builtin_convertvector(j, V4);
-  V4 h00, h10, h01, h11;
-  const float* h = g.h.data();
-  for (int s = 0; s < 4; ++s) {
-    const float* c = h + size_t(j[s]) * g.nu + i[s];
-    h00[s] = c[0];
-    h10[s] = c[1];
-    h01[s] = c[g.nu];
-    h11[s] = c[g.nu + 1];
-  }
-  const V4 a = h00 + fx * (h10 - h00);
-  const V4 b = h01 + fx * (h11 - h01);
-  out = a + fy * (b - a);
 }
 
 // The four samples at once. Frame products are written out in Eigen's order: a dot product
@@ -121,10 +85,6 @@ __attribute__((target("avx2"))) void stencil4_avx2(const PatchSurface& home,
 void stencil4_baseline(const PatchSurface& home, std::span<const PatchSurface* const> others,
                        double u, double v, double d, double out[4][3]) {
   stencil4(home, others, u, v, d, out);
-}
-
-bool sampleable(const PatchSurface& s) {
-  return s.height.nu >= 2 && s.height.nv >= 2 && s.weight.nu >= 2 && s.weight.nv >= 2;
 }
 
 }  // namespace

@@ -1064,6 +1064,16 @@ FilterReport phase_filter(Ctx& c, const std::string& output, const spectral::Fil
   const uint64_t per_unit = std::max<uint64_t>(1, c.params.unit_points);
   std::vector<uint32_t> patch_sizes;  // of the patches written in this run, in order
   double sda_se = 0;
+  // Per thread: the blender's scratch, and a patch's points and results as it blends them
+  // (taken after the surface waits, so no other patch's task can run on the thread meanwhile).
+  struct Blend {
+    blend::PatchBlender blender;
+    blend::Cover cover;
+    std::vector<const blend::PatchSurface*> others;
+    std::vector<Eigen::Vector3d> x;
+    std::vector<blend::BlendedPoint> blended;
+  };
+  tbb::enumerable_thread_specific<Blend> blend_scratch;
   ordered_stream<Out>(
       next, count, c.plan.in_flight,
       [&](uint32_t id) {
@@ -1100,17 +1110,23 @@ FilterReport phase_filter(Ctx& c, const std::string& output, const spectral::Fil
         ns_read += ns_since(t0);
         t0 = Clock::now();
         out->end = ranges.back().begin + ranges.back().count;
-        detail::CoverMasks covering;
-        covering.build(ranges, nbs);
-        std::vector<const blend::PatchSurface*> others;
-        for (size_t k = 0; k < out->points.size(); ++k) {
-          others.clear();
-          covering.at(k, [&](size_t q) { others.push_back(&nbs[q]->surface); });
+        Blend& bl = blend_scratch.local();
+        detail::build_cover(ranges, nbs, bl.cover);
+        bl.others.clear();
+        for (const auto& nb : nbs) bl.others.push_back(&nb->surface);
+        const size_t n = out->points.size();
+        bl.x.resize(n);
+        for (size_t k = 0; k < n; ++k) {
+          const Point& p = out->points[k];
+          bl.x[k] = Eigen::Vector3d(p.p[0], p.p[1], p.p[2]);
+        }
+        bl.blended.resize(n);
+        bl.blender.blend(bl.x, home->surface, bl.others, bl.cover, c.params.spectral.blend,
+                         bl.blended);
+        for (size_t k = 0; k < n; ++k) {
           Point& p = out->points[k];
-          const Eigen::Vector3d x(p.p[0], p.p[1], p.p[2]);
+          const blend::BlendedPoint& b = bl.blended[k];
           const Eigen::Vector3d n0(p.n[0], p.n[1], p.n[2]);
-          blend::BlendedPoint b =
-              blend::blend_point(x, home->surface, others, c.params.spectral.blend);
           const double sign = b.normal.dot(n0) < 0 ? -1.0 : 1.0;
           for (int a = 0; a < 3; ++a) {
             p.p[a] = b.position[a];

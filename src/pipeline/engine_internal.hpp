@@ -21,6 +21,7 @@
 #include <unordered_map>
 #include <vector>
 
+#include "specstream/blend/blend.hpp"
 #include "specstream/core/memory.hpp"
 #include "specstream/geom/point.hpp"
 #include "specstream/store/store.hpp"
@@ -108,44 +109,28 @@ inline void range_spans(const store::StoreReader& s, uint64_t begin, uint64_t co
   }
 }
 
-// The neighbours whose overlap holds each interior point of a patch, one bit per neighbour
-// and point. build() walks every neighbour's ascending overlap ids over the patch's ascending
+// The neighbours whose overlap holds each interior point of a patch (the patch's interior is
+// `ranges`, ascending store index ranges; k counts its points across them): for neighbour q,
+// the ascending k its overlap ids hold. Every neighbour's ascending ids are walked over the
 // ranges once (each id is looked at once, or skipped by a binary search), instead of testing
-// every neighbour at every point; at(k) then visits the k-th point's neighbours in ascending
-// index q, the order of `nbs`.
-class CoverMasks {
- public:
-  template <class Ranges, class Neighbours>
-  void build(const Ranges& ranges, const Neighbours& nbs) {
-    words_ = (nbs.size() + 63) / 64;
-    uint64_t points = 0;
-    for (const auto& r : ranges) points += r.count;
-    bits_.assign(points * words_, 0);
-    for (size_t q = 0; q < nbs.size(); ++q) {
-      const auto& ids = nbs[q]->overlap_ids;
-      auto it = ids.begin();
-      uint64_t first = 0;  // the patch's index of the range's first point
-      for (const auto& r : ranges) {
-        it = std::lower_bound(it, ids.end(), r.begin);
-        const uint64_t end = r.begin + r.count;
-        for (; it != ids.end() && *it < end; ++it)
-          bits_[(first + (*it - r.begin)) * words_ + q / 64] |= uint64_t(1) << (q % 64);
-        first += r.count;
-      }
+// every neighbour at every point.
+template <class Ranges, class Neighbours>
+void build_cover(const Ranges& ranges, const Neighbours& nbs, blend::Cover& cover) {
+  cover.clear();
+  for (size_t q = 0; q < nbs.size(); ++q) {
+    const auto& ids = nbs[q]->overlap_ids;
+    auto it = ids.begin();
+    uint64_t first = 0;  // the patch's index of the range's first point
+    for (const auto& r : ranges) {
+      it = std::lower_bound(it, ids.end(), r.begin);
+      const uint64_t end = r.begin + r.count;
+      for (; it != ids.end() && *it < end; ++it)
+        cover.points.push_back(uint32_t(first + (*it - r.begin)));
+      first += r.count;
     }
+    cover.end_neighbour();
   }
-  // Calls take(q) for every neighbour q whose overlap holds the patch's k-th point.
-  template <class Take>
-  void at(size_t k, Take&& take) const {
-    for (size_t w = 0; w < words_; ++w)
-      for (uint64_t b = bits_[k * words_ + w]; b != 0; b &= b - 1)
-        take(w * 64 + size_t(std::countr_zero(b)));
-  }
-
- private:
-  size_t words_ = 0;
-  std::vector<uint64_t> bits_;
-};
+}
 
 // The patches that ask for a patch's surfaces, ascending: the patch and its neighbours (the
 // `uses` of a NextUseCache entry), into `a` (whose capacity is reused).

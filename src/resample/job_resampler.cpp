@@ -116,6 +116,12 @@ struct Scratch {
   PointBuckets buckets;
   std::vector<NeighbourRate> neighbours;
   std::vector<Site> sites;
+  // The measure's blend of the interior points.
+  blend::PatchBlender blender;
+  blend::Cover cover;
+  std::vector<const blend::PatchSurface*> others;
+  std::vector<Eigen::Vector3d> x;
+  std::vector<blend::BlendedPoint> blended;
 };
 
 class Job {
@@ -463,16 +469,17 @@ JobResampleStats resample_job(const std::string& job_dir, const std::string& out
         if (!options.measure) return m;
         // Every interior point against the blended band-limited surface: the covering patches
         // are the neighbours whose (ascending) overlap ids hold the point.
-        pipeline::detail::CoverMasks covering;
-        covering.build(r.interior_ranges, nbs);
-        std::vector<const blend::PatchSurface*> others;
+        pipeline::detail::build_cover(r.interior_ranges, nbs, s.cover);
+        s.others.clear();
+        for (const auto& nb : nbs) s.others.push_back(&nb->filtered);
         const uint64_t interior = r.interior_count();
+        s.x.resize(interior);
+        for (size_t k = 0; k < interior; ++k) s.x[k] = pos(s.seen[k]);
+        s.blended.resize(interior);
+        s.blender.blend(s.x, home->filtered, s.others, s.cover, blend, s.blended);
         for (size_t k = 0; k < interior; ++k) {
-          others.clear();
-          covering.at(k, [&](size_t q) { others.push_back(&nbs[q]->filtered); });
-          const Eigen::Vector3d x = pos(s.seen[k]);
-          const blend::BlendedPoint b = blend::blend_point(x, home->filtered, others, blend);
-          const double d = std::abs((x - b.position).dot(b.normal));
+          const blend::BlendedPoint& b = s.blended[k];
+          const double d = std::abs((s.x[k] - b.position).dot(b.normal));
           m->se += d * d;
           m->max = std::max(m->max, d);
         }

@@ -1,1 +1,2 @@
 specstream_add_test(test_blend_stencil SOURCES stencil_test.cpp LINK specstream_blend)
+specstream_add_test(test_blend_patch_blender SOURCES patch_blender_test.cpp LINK specstream_blend)

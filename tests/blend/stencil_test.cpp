@@ -9,49 +9,12 @@
 #include <vector>
 
 #include "blend/stencil.hpp"
+#include "random_surfaces.hpp"
 
 namespace specstream::blend {
 namespace {
 
 using detail::StencilPath;
-
-// A frame turned from the identity by a small random rotation, near the origin.
-sda::PatchFrame random_frame(std::mt19937& rng) {
-  std::normal_distribution<double> tilt(0.0, 0.2), shift(0.0, 0.3);
-  Eigen::Vector3d n(tilt(rng), tilt(rng), 1.0);
-  n.normalize();
-  Eigen::Vector3d u = Eigen::Vector3d(1, tilt(rng), 0) - n * n.x();
-  u.normalize();
-  sda::PatchFrame f;
-  f.origin = {shift(rng), shift(rng), 0.1 * shift(rng)};
-  f.axis_n = n;
-  f.axis_u = u;
-  f.axis_v = n.cross(u);
-  return f;
-}
-
-void random_grid(std::mt19937& rng, const sda::Rect2& box, int max_side, double lo, double hi,
-                 sda::HeightGrid& g) {
-  std::uniform_int_distribution<int> side(2, max_side);
-  g.set_geometry(box, {side(rng), side(rng)});
-  std::uniform_real_distribution<double> value(lo, hi);
-  for (float& h : g.h) h = float(value(rng));
-}
-
-PatchSurface random_surface(std::mt19937& rng) {
-  std::uniform_real_distribution<double> half(0.2, 1.0), grow(0.05, 0.3);
-  PatchSurface s;
-  s.frame = random_frame(rng);
-  const double hu = half(rng), hv = half(rng);
-  s.interior = {-hu, -hv, hu, hv};
-  s.extended = {-hu - grow(rng), -hv - grow(rng), hu + grow(rng), hv + grow(rng)};
-  random_grid(rng, s.extended, 40, -0.2, 0.2, s.height);
-  // Weights below zero and exact zeros exercise max(0, w) and the skipped contributions.
-  random_grid(rng, s.extended, 40, -0.3, 1.0, s.weight);
-  for (size_t k = 0; k < s.weight.h.size(); k += 7) s.weight.h[k] = 0.f;
-  s.spacing = 0.02;
-  return s;
-}
 
 bool same_bits(const Eigen::Vector3d a[4], const Eigen::Vector3d b[4]) {
   return std::memcmp(a, b, 4 * sizeof(Eigen::Vector3d)) == 0;

@@ -2,7 +2,7 @@
 // returns is what make() made for that key; evicting by next use makes each value once where a
 // cache of the same size evicting by last use makes many again; a value being made is waited
 // for, not made twice (or, asked without waiting, skipped); a failed make reaches every waiter and
-// can be retried. And the masks of the neighbours covering each interior point.
+// can be retried. And the cover: the neighbours covering each interior point.
 #include <gtest/gtest.h>
 
 #include <algorithm>
@@ -214,10 +214,11 @@ TEST(NextUseCache, AFailedMakeReachesTheWaiterAndCanBeRetried) {
   EXPECT_EQ(v->key, 3u);
 }
 
-// The covering neighbours of every interior point, from the masks, are exactly the neighbours
-// whose overlap ids hold the point's store index, in ascending neighbour order: for ranges
-// with gaps, ids inside and outside the ranges, and more than 64 neighbours (two mask words).
-TEST(CoverMasks, GiveEveryNeighbourWhoseOverlapHoldsThePoint) {
+// The covering neighbours of every interior point, from the cover, are exactly the neighbours
+// whose overlap ids hold the point's store index, in ascending neighbour order, and each
+// neighbour's points ascend: for ranges with gaps, ids inside and outside the ranges, and
+// many neighbours.
+TEST(BuildCover, GivesEveryNeighbourWhoseOverlapHoldsThePoint) {
   struct Neighbour {
     std::vector<uint64_t> overlap_ids;
   };
@@ -235,8 +236,11 @@ TEST(CoverMasks, GiveEveryNeighbourWhoseOverlapHoldsThePoint) {
         if (rng() % 5 == 0) nb->overlap_ids.push_back(id);
       nbs.push_back(std::move(nb));
     }
-    specstream::pipeline::detail::CoverMasks masks;
-    masks.build(ranges, nbs);
+    specstream::blend::Cover cover;
+    specstream::pipeline::detail::build_cover(ranges, nbs, cover);
+    ASSERT_EQ(cover.neighbours(), nbs.size());
+    for (size_t q = 0; q < nbs.size(); ++q)
+      ASSERT_TRUE(std::is_sorted(cover.of(q).begin(), cover.of(q).end())) << q;
     size_t k = 0, held = 0;
     for (const Range& r : ranges)
       for (uint64_t g = r.begin; g < r.begin + r.count; ++g, ++k) {
@@ -244,7 +248,9 @@ TEST(CoverMasks, GiveEveryNeighbourWhoseOverlapHoldsThePoint) {
         for (size_t q = 0; q < nbs.size(); ++q)
           if (std::binary_search(nbs[q]->overlap_ids.begin(), nbs[q]->overlap_ids.end(), g))
             expected.push_back(q);
-        masks.at(k, [&](size_t q) { got.push_back(q); });
+        for (size_t q = 0; q < nbs.size(); ++q)
+          if (std::binary_search(cover.of(q).begin(), cover.of(q).end(), uint32_t(k)))
+            got.push_back(q);
         ASSERT_EQ(got, expected) << "point " << g << " with " << n_neighbours << " neighbours";
         held += got.size();
       }

@@ -71,4 +71,48 @@ struct BlendedPoint {
 BlendedPoint blend_point(const Eigen::Vector3d& x, const PatchSurface& home,
                          std::span<const PatchSurface* const> others, const BlendParams& params);
 
+// Which neighbours of a patch cover which of its points: for neighbour q, the ascending
+// indices of the points its extended domain holds, points[offsets[q]] .. points[offsets[q + 1]].
+struct Cover {
+  std::vector<uint32_t> offsets{0};
+  std::vector<uint32_t> points;
+
+  void clear() {
+    offsets.assign(1, 0);
+    points.clear();
+  }
+  // Closes the list of the next neighbour (its points were appended to `points`).
+  void end_neighbour() { offsets.push_back(uint32_t(points.size())); }
+  size_t neighbours() const { return offsets.size() - 1; }
+  std::span<const uint32_t> of(size_t q) const {
+    return {points.data() + offsets[q], points.data() + offsets[q + 1]};
+  }
+};
+
+// Blends every point of one home patch at once: for each point, bit for bit what blend_point
+// gives with the neighbours that cover it, in ascending order. The home surface is evaluated
+// over all the points, then each neighbour's surface over all the points it covers, four
+// points to a vector (one patch's frame and grids stay at hand across its points, and the
+// dependent chains of four points run side by side). Scratch is reused across calls.
+class PatchBlender {
+ public:
+  // The instruction set of the vector passes (kAuto: AVX2 where the CPU has it, else SSE2);
+  // every choice gives the same bits, and the tests pin each to show it.
+  enum class Isa { kAuto, kBaseline, kAvx2 };
+
+  // x[k]: the k-th point's original position; cover: the points of x each of `neighbours`
+  // covers; out[k]: the k-th point blended (out.size() == x.size()).
+  void blend(std::span<const Eigen::Vector3d> x, const PatchSurface& home,
+             std::span<const PatchSurface* const> neighbours, const Cover& cover,
+             const BlendParams& params, std::span<BlendedPoint> out, Isa isa = Isa::kAuto);
+
+ private:
+  std::vector<double> lanes_;                // per point: the fields of the passes, one array each
+  std::vector<double> contribution_;         // per covered point of a neighbour: weight and normal
+  std::vector<uint32_t> count_;              // per point: contributions blend_point would keep
+  std::vector<uint8_t> refit_;               // per point: the conservative check asks for a refit
+  std::vector<uint32_t> others_at_;          // per point: offsets into others_
+  std::vector<const PatchSurface*> others_;  // per point: the neighbours that cover it
+};
+
 }  // namespace specstream::blend
