@@ -45,16 +45,19 @@ void convex_hull(std::span<const Eigen::Vector2d> pts, std::vector<Eigen::Vector
   }
   if (any) {
     const double scale = std::max(ext[4].x() - ext[0].x(), ext[6].y() - ext[2].y());
+    // Each edge's margin, once (a square root per edge and point was most of the filter).
+    double margin[8];
+    bool edge[8];
+    for (int k = 0; k < 8; ++k) {
+      const double len = (ext[(k + 1) % 8] - ext[k]).norm();
+      edge[k] = len > 0;  // a zero-length edge (repeated extreme) gives no constraint
+      margin[k] = 1e-9 * len * scale;
+    }
     for (const auto& q : pts) {
       if (!std::isfinite(q.x()) || !std::isfinite(q.y())) continue;
       bool inside = scale > 0;
-      for (int k = 0; k < 8 && inside; ++k) {
-        const Eigen::Vector2d& a = ext[k];
-        const Eigen::Vector2d& b = ext[(k + 1) % 8];
-        const double len = (b - a).norm();
-        // A zero-length edge (repeated extreme) gives no constraint.
-        if (len > 0 && cross(a, b, q) <= 1e-9 * len * scale) inside = false;
-      }
+      for (int k = 0; k < 8 && inside; ++k)
+        if (edge[k] && cross(ext[k], ext[(k + 1) % 8], q) <= margin[k]) inside = false;
       if (!inside) p.push_back(q);
     }
   }
