@@ -49,6 +49,12 @@ struct Buffers {
   fftwf_complex* col = nullptr;
   fftwf_complex* cplx = nullptr;
   size_t row_cap = 0, col_cap = 0, cplx_cap = 0;
+  // The detrend's per-column factors.
+  std::vector<double> tx, tqx;
+  void reserve_terms(int nu) {
+    tx.resize(size_t(nu));
+    tqx.resize(size_t(nu));
+  }
   void reserve(int tu, int tv) {
     const size_t ncu = size_t(tu / 2 + 1);
     if (size_t(tu) > row_cap) {
@@ -89,6 +95,46 @@ struct Buffers {
 Buffers& thread_buffers() {
   thread_local Buffers b;
   return b;
+}
+
+// The detrend's sums that depend on the grid's size only, each in the order of a plain loop
+// over the cells (j, then i): the same bits as summing them beside the heights' sums.
+struct GridSums {
+  double cx, cy, mx2, my2, nxx, nyy, nxy, qxx, qyy;
+};
+
+const GridSums& grid_sums(int nu, int nv) {
+  thread_local std::map<std::pair<int, int>, GridSums> cache;
+  auto [it, fresh] = cache.try_emplace({nu, nv});
+  GridSums& g = it->second;
+  if (!fresh) return g;
+  g.cx = 0.5 * (nu - 1);
+  g.cy = 0.5 * (nv - 1);
+  double mx2 = 0, my2 = 0;
+  for (int i = 0; i < nu; ++i) mx2 += (i - g.cx) * (i - g.cx);
+  for (int j = 0; j < nv; ++j) my2 += (j - g.cy) * (j - g.cy);
+  mx2 /= nu;
+  my2 /= nv;
+  double nxx = 0, nyy = 0, nxy = 0, qxx = 0, qyy = 0;
+  for (int j = 0; j < nv; ++j) {
+    const double y = j - g.cy;
+    for (int i = 0; i < nu; ++i) {
+      const double x = i - g.cx;
+      nxx += x * x;
+      nyy += y * y;
+      nxy += x * x * y * y;
+      qxx += (x * x - mx2) * (x * x - mx2);
+      qyy += (y * y - my2) * (y * y - my2);
+    }
+  }
+  g.mx2 = mx2;
+  g.my2 = my2;
+  g.nxx = nxx;
+  g.nyy = nyy;
+  g.nxy = nxy;
+  g.qxx = qxx;
+  g.qyy = qyy;
+  return g;
 }
 
 bool is_mirror(Boundary b) { return b == Boundary::kMirror || b == Boundary::kDetrendMirror; }
@@ -172,31 +218,32 @@ void FftEngine::forward(const sda::HeightGrid& grid, Spectrum& out, Boundary bou
     // of the spectrum: what is transformed and filtered is the detail on the curved base
     // shape, so restoring filters never amplify the base curvature and the mirror extension
     // has smaller slope kinks at the edges.
-    const double cx = 0.5 * (nu - 1), cy = 0.5 * (nv - 1);
-    double mx2 = 0, my2 = 0;
-    for (int i = 0; i < nu; ++i) mx2 += (i - cx) * (i - cx);
-    for (int j = 0; j < nv; ++j) my2 += (j - cy) * (j - cy);
-    mx2 /= nu;
-    my2 /= nv;
+    const GridSums& g = grid_sums(nu, nv);
+    const double mx2 = g.mx2, my2 = g.my2;
+    // The per-column and per-row factors, as the sums' terms compute them.
+    Buffers& buf = thread_buffers();
+    buf.reserve_terms(nu);
+    for (int i = 0; i < nu; ++i) {
+      const double x = i - g.cx;
+      buf.tx[i] = x;
+      buf.tqx[i] = x * x - mx2;
+    }
+    // Six chains of additions, each in the order of a plain loop over the cells (j, then i).
     double s0 = 0, sx = 0, sy = 0, sxx = 0, sxy = 0, syy = 0;
-    double nxx = 0, nyy = 0, nxy = 0, qxx = 0, qyy = 0;
     for (int j = 0; j < nv; ++j) {
-      const double y = j - cy;
+      const double y = j - g.cy, qy = y * y - my2;
+      const float* row = grid.h.data() + size_t(j) * nu;
       for (int i = 0; i < nu; ++i) {
-        const double x = i - cx, h = grid.h[size_t(j) * nu + i];
+        const double x = buf.tx[i], h = row[i];
         s0 += h;
         sx += x * h;
         sy += y * h;
-        sxx += (x * x - mx2) * h;
+        sxx += buf.tqx[i] * h;
         sxy += x * y * h;
-        syy += (y * y - my2) * h;
-        nxx += x * x;
-        nyy += y * y;
-        nxy += x * x * y * y;
-        qxx += (x * x - mx2) * (x * x - mx2);
-        qyy += (y * y - my2) * (y * y - my2);
+        syy += qy * h;
       }
     }
+    const double nxx = g.nxx, nyy = g.nyy, nxy = g.nxy, qxx = g.qxx, qyy = g.qyy;
     out.trend[0] = s0 / (double(nu) * nv);
     out.trend[1] = nxx > 0 ? sx / nxx : 0.0;
     out.trend[2] = nyy > 0 ? sy / nyy : 0.0;
@@ -226,10 +273,9 @@ void FftEngine::forward(const sda::HeightGrid& grid, Spectrum& out, Boundary bou
       continue;
     }
     const float* src = grid.h.data() + size_t(j) * nu;
-    for (int i = 0; i < tu; ++i) {
-      const int is = i < nu ? i : 2 * nu - 1 - i;  // half-sample mirror about the box edge
-      buf.row[i] = float(src[is] - out.trend_at(is - cx, j - cy));
-    }
+    for (int i = 0; i < nu; ++i) buf.row[i] = float(src[i] - out.trend_at(i - cx, j - cy));
+    // The mirrored half repeats the row's values (a half-sample mirror about the box edge).
+    for (int i = nu; i < tu; ++i) buf.row[i] = buf.row[2 * nu - 1 - i];
     fftwf_execute_dft_r2c(rows, buf.row, buf.row_c);
     std::memcpy(static_cast<void*>(dst), buf.row_c, row_bytes);
   }

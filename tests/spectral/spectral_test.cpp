@@ -10,6 +10,7 @@
 #include <cmath>
 #include <cstdio>
 #include <cstdlib>
+#include <cstring>
 #include <functional>
 #include <new>
 #include <numbers>
@@ -95,6 +96,57 @@ TEST(Fft, InverseOfForwardIsIdentity) {
       EXPECT_LT(maxerr, 1e-4) << nu << "x" << nv << " " << boundary_name(b);
     }
   }
+}
+
+// The quadric the detrend removes, as a plain loop over the cells states it: the engine sums
+// the size-only terms apart (once per size) and must give the same bits.
+TEST(Fft, DetrendGivesThePlainLoopsBits) {
+  std::mt19937_64 rng(5);
+  std::normal_distribution<double> N(0, 1);
+  for (int round = 0; round < 2; ++round)  // the second round finds the sizes' sums made
+    for (auto [nu, nv] : {std::pair{50, 50}, std::pair{37, 23}, std::pair{2, 2},
+                          std::pair{180, 120}, std::pair{1, 9}, std::pair{9, 1}}) {
+      HeightGrid g = make_grid(nu, nv, 0.1, 0.2, [&](double u, double v) {
+        return 0.3 * u * u - 0.2 * u * v + 0.1 * v + 1e-3 * N(rng);
+      });
+      const double cx = 0.5 * (nu - 1), cy = 0.5 * (nv - 1);
+      double mx2 = 0, my2 = 0;
+      for (int i = 0; i < nu; ++i) mx2 += (i - cx) * (i - cx);
+      for (int j = 0; j < nv; ++j) my2 += (j - cy) * (j - cy);
+      mx2 /= nu;
+      my2 /= nv;
+      double s0 = 0, sx = 0, sy = 0, sxx = 0, sxy = 0, syy = 0;
+      double nxx = 0, nyy = 0, nxy = 0, qxx = 0, qyy = 0;
+      for (int j = 0; j < nv; ++j) {
+        const double y = j - cy;
+        for (int i = 0; i < nu; ++i) {
+          const double x = i - cx, h = g.h[size_t(j) * nu + i];
+          s0 += h;
+          sx += x * h;
+          sy += y * h;
+          sxx += (x * x - mx2) * h;
+          sxy += x * y * h;
+          syy += (y * y - my2) * h;
+          nxx += x * x;
+          nyy += y * y;
+          nxy += x * x * y * y;
+          qxx += (x * x - mx2) * (x * x - mx2);
+          qyy += (y * y - my2) * (y * y - my2);
+        }
+      }
+      const double want[6] = {s0 / (double(nu) * nv),    nxx > 0 ? sx / nxx : 0.0,
+                              nyy > 0 ? sy / nyy : 0.0,  qxx > 1e-12 ? sxx / qxx : 0.0,
+                              nxy > 0 ? sxy / nxy : 0.0, qyy > 1e-12 ? syy / qyy : 0.0};
+      for (Boundary b : {Boundary::kDetrend, Boundary::kDetrendMirror}) {
+        Spectrum s;
+        FftEngine::instance().forward(g, s, b);
+        for (int k = 0; k < 6; ++k)
+          EXPECT_EQ(std::memcmp(&s.trend[k], &want[k], sizeof(double)), 0)
+              << nu << "x" << nv << " term " << k << ": " << s.trend[k] << " against " << want[k];
+        EXPECT_EQ(s.trend_mx2, mx2);
+        EXPECT_EQ(s.trend_my2, my2);
+      }
+    }
 }
 
 TEST(Fft, PlansReusedAndThreadsAgree) {
