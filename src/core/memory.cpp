@@ -38,6 +38,20 @@ void limit_heap_fragmentation(size_t bytes) {
 #endif
 }
 
+RetainedHeapTop::RetainedHeapTop(size_t bytes) {
+#ifdef __GLIBC__
+  mallopt(M_TOP_PAD, static_cast<int>(std::min<size_t>(bytes, INT_MAX)));
+#else
+  (void)bytes;
+#endif
+}
+
+RetainedHeapTop::~RetainedHeapTop() {
+#ifdef __GLIBC__
+  mallopt(M_TOP_PAD, 128 << 10);
+#endif
+}
+
 void release_free_heap() {
 #ifdef __GLIBC__
   malloc_trim(0);

@@ -596,6 +596,13 @@ uint32_t blocks_in_flight(const EngineParams& p) {
 
 LayoutState phase_layout(Ctx& c, const bsp::BlockTree& tree, LayoutReport& report,
                          PhaseReport& pr) {
+  // Each block's arrays are allocated and freed on every thread (core/memory.hpp): a
+  // sixteenth of the budget, at most 64 MiB (the size of a thread's heap), stays with them.
+  // In a whole run the phases before had already raised glibc's own thresholds that far; a
+  // job resumed at its layout started from the defaults and faulted its pages in again block
+  // after block (20 M points: layout phase 7.5 s with 0.52-0.57 M page faults, 5.0 s with
+  // 0.03-0.05 M with this; a whole run is the same, 18.8 / 18.5 s).
+  const RetainedHeapTop retained(size_t(std::min<uint64_t>(c.params.memory / 16, 64ull << 20)));
   const std::string bsp_store = job_file(c.dir, "bsp.store");
   const std::string points_store = job_file(c.dir, "points.store");
   const std::string partial = points_store + ".partial";

@@ -29,6 +29,22 @@ MemoryUse read_memory_use();
 // each mapping is faulted in afresh, which more than doubled the layout phase's CPU time.
 void limit_heap_fragmentation(size_t bytes = size_t(64) << 10);
 
+// While it lives, every heap arena keeps up to `bytes` of free memory at its top instead of
+// handing it back to the kernel whenever a free leaves more than that there (glibc's
+// M_TOP_PAD; elsewhere nothing happens); then the default (128 KiB) again. For a phase whose
+// workers allocate and free tens of MiB per unit of work (the layout's blocks) in a process
+// that starts with it (a resumed job): glibc raises its trim threshold only after it has freed
+// large mapped blocks, and until then each thread's arena shrank after every block and the
+// next block faulted the same pages in again. Setting it also stops glibc's adaptive mmap
+// threshold where it stands, as limit_heap_fragmentation does.
+class RetainedHeapTop {
+ public:
+  explicit RetainedHeapTop(size_t bytes);
+  ~RetainedHeapTop();
+  RetainedHeapTop(const RetainedHeapTop&) = delete;
+  RetainedHeapTop& operator=(const RetainedHeapTop&) = delete;
+};
+
 // Hands the whole free pages inside the heap's arenas back to the kernel (glibc's malloc_trim;
 // elsewhere nothing happens). For a phase boundary: what the phase before left free (holes
 // between blocks that are still in use, which the heap cannot give back by itself) would
