@@ -9,9 +9,12 @@
 #include <unistd.h>
 
 #include <algorithm>
+#include <atomic>
 #include <cstddef>
 #include <cstring>
 #include <filesystem>
+#include <memory>
+#include <mutex>
 
 #include "specstream/core/checksum.hpp"
 #include "specstream/core/error.hpp"
@@ -85,9 +88,31 @@ struct StoreWriter::Impl {
   uint64_t raw_total = 0, compressed_total = 0;
   Box3 bounds;
 
+  // Encodes and compresses the batch's slots in parallel, and writes each to the file in slot
+  // order as soon as it and every slot before it are compressed: the writes (a copy of the
+  // compressed bytes into the page cache, a sixth of an import's time) then run beside the
+  // other slots' compression instead of after all of it. One thread writes at a time; a thread
+  // that finds the writer busy goes back to compressing, and the writer takes up the slots that
+  // became ready meanwhile (the same bytes in the same order as writing them all afterwards).
   void process(Batch& b) {
     const size_t n = b.used;
     const bool shuffle = options.shuffle;
+    std::unique_ptr<std::atomic<bool>[]> ready(new std::atomic<bool>[n]);
+    for (size_t s = 0; s < n; ++s) ready[s].store(false, std::memory_order_relaxed);
+    std::mutex writing;
+    size_t next = 0;  // the first slot not yet written (guarded by `writing`)
+    auto write_ready = [&] {
+      while (true) {
+        {
+          std::unique_lock lock(writing, std::try_to_lock);
+          if (!lock.owns_lock()) return;  // the holder re-checks after it lets go
+          while (next < n && ready[next].load(std::memory_order_acquire)) write_slot(b, next++);
+        }
+        // A slot that became ready while this thread held the lock, and whose thread found it
+        // held, is this thread's to write.
+        if (!(next_is_ready(ready.get(), n, next, writing))) return;
+      }
+    };
     tbb::parallel_for(size_t(0), n, [&](size_t s) {
       Slot& slot = b.slots[s];
       format::encode_raw(slot.points.data(), static_cast<uint32_t>(slot.points.size()),
@@ -99,27 +124,40 @@ struct StoreWriter::Impl {
                                          static_cast<int>(slot.raw.size()), bound);
       if (c <= 0) throw Error("LZ4 compression failed for a chunk of store '" + dir + "'");
       slot.info.compressed_size = static_cast<uint32_t>(c);
+      ready[s].store(true, std::memory_order_release);
+      write_ready();
     });
+    // Every slot is compressed: the ones the threads left are written here.
+    std::lock_guard lock(writing);
+    while (next < n) write_slot(b, next++);
+  }
+
+  static bool next_is_ready(const std::atomic<bool>* ready, size_t n, const size_t& next,
+                            std::mutex& writing) {
+    std::lock_guard lock(writing);
+    return next < n && ready[next].load(std::memory_order_acquire);
+  }
+
+  // Appends slot s (compressed) to the file as the next chunk. The store's id comes from the
+  // first chunk's raw bytes, so the first slot written sets it.
+  void write_slot(Batch& b, size_t s) {
+    Slot& slot = b.slots[s];
     if (!have_id) {
       store_id = options.store_id;
-      if (store_id == 0) store_id = derive_id(n ? b.slots[0].raw.data() : nullptr,
-                                              n ? b.slots[0].raw.size() : 0);
+      if (store_id == 0) store_id = derive_id(slot.raw.data(), slot.raw.size());
       have_id = true;
     }
-    for (size_t s = 0; s < n; ++s) {
-      Slot& slot = b.slots[s];
-      ChunkInfo& info = slot.info;
-      info.id = chunks.size();
-      info.offset = format::kPointsHeaderBytes + compressed_total;
-      info.first_point = chunks.empty() ? 0 : chunks.back().first_point + chunks.back().point_count;
-      info.checksum =
-          xxh64(slot.compressed.data(), info.compressed_size, chunk_seed(store_id, info.id));
-      points_file->write(slot.compressed.data(), info.compressed_size);
-      compressed_total += info.compressed_size;
-      raw_total += info.raw_size;
-      bounds.add(info.bounds);
-      chunks.push_back(info);
-    }
+    ChunkInfo& info = slot.info;
+    info.id = chunks.size();
+    info.offset = format::kPointsHeaderBytes + compressed_total;
+    info.first_point = chunks.empty() ? 0 : chunks.back().first_point + chunks.back().point_count;
+    info.checksum =
+        xxh64(slot.compressed.data(), info.compressed_size, chunk_seed(store_id, info.id));
+    points_file->write(slot.compressed.data(), info.compressed_size);
+    compressed_total += info.compressed_size;
+    raw_total += info.raw_size;
+    bounds.add(info.bounds);
+    chunks.push_back(info);
   }
 
   uint64_t derive_id(const uint8_t* raw, size_t n) const {
