@@ -127,13 +127,7 @@ const GridSums& grid_sums(int nu, int nv) {
       qyy += (y * y - my2) * (y * y - my2);
     }
   }
-  g.mx2 = mx2;
-  g.my2 = my2;
-  g.nxx = nxx;
-  g.nyy = nyy;
-  g.nxy = nxy;
-  g.qxx = qxx;
-  g.qyy = qyy;
+  g = GridSums{g.cx, g.cy, mx2, my2, nxx, nyy, nxy, qxx, qyy};
   return g;
 }
 

@@ -140,17 +140,7 @@ TEST(PatchBlender, OneNodeGridsTakeTheScalarForm) {
 TEST(PatchBlender, BlendsFlatCoplanarPatchesOntoTheirPlane) {
   // Two coplanar flat patches with constant weights: every point lands on z = 0.1 above its
   // own (u, v), with the plane's normal and no refit.
-  PatchSurface a, b;
-  for (PatchSurface* s : {&a, &b}) {
-    s->frame = sda::PatchFrame{};
-    s->interior = {-1, -1, 1, 1};
-    s->extended = {-1.2, -1.2, 1.2, 1.2};
-    s->height.set_geometry(s->extended, {8, 8});
-    for (float& h : s->height.h) h = 0.1f;
-    s->weight.set_geometry(s->extended, {8, 8});
-    for (float& w : s->weight.h) w = 0.5f;
-    s->spacing = 0.01;
-  }
+  const PatchSurface a = flat_surface(0.1f, 0.5f), b = flat_surface(0.1f, 0.5f);
   const std::vector<Eigen::Vector3d> x = {{0.25, -0.5, 0.3}, {-0.9, 0.7, -0.2}, {0, 0, 0}};
   Cover cover;
   cover.points = {0, 2};

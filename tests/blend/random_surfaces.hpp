@@ -1,5 +1,6 @@
-// Random patch surfaces for the blend's tests: frames turned a little from the identity near
-// the origin, grids of random size and values, weights that go below zero and hit exact zeros.
+// Patch surfaces for the blend's tests: random ones (frames turned a little from the identity
+// near the origin, grids of random size and values, weights that go below zero and hit exact
+// zeros), and flat ones whose blends are known exactly.
 #pragma once
 
 #include <random>
@@ -43,6 +44,21 @@ inline PatchSurface random_surface(std::mt19937& rng) {
   random_grid(rng, s.extended, 40, -0.3, 1.0, s.weight);
   for (size_t k = 0; k < s.weight.h.size(); k += 7) s.weight.h[k] = 0.f;
   s.spacing = 0.02;
+  return s;
+}
+
+// The plane z = height over [-1.2, 1.2]^2 (interior [-1, 1]^2) in the identity frame, with a
+// constant weight.
+inline PatchSurface flat_surface(float height, float weight) {
+  PatchSurface s;
+  s.frame = sda::PatchFrame{};
+  s.interior = {-1, -1, 1, 1};
+  s.extended = {-1.2, -1.2, 1.2, 1.2};
+  s.height.set_geometry(s.extended, {8, 8});
+  for (float& h : s.height.h) h = height;
+  s.weight.set_geometry(s.extended, {8, 8});
+  for (float& w : s.weight.h) w = weight;
+  s.spacing = 0.01;
   return s;
 }
 

@@ -66,16 +66,7 @@ TEST(BlendedStencil, VectorPathsGiveTheReferenceBits) {
 TEST(BlendedStencil, StaysFiniteAndExactOnFlatOverlappingPatches) {
   // Two coplanar flat patches with constant weights: every blended sample lies on the plane
   // z = 0.1 at the sample's own (u, v), whatever the weights.
-  PatchSurface a, b;
-  for (PatchSurface* s : {&a, &b}) {
-    s->frame = sda::PatchFrame{};
-    s->interior = {-1, -1, 1, 1};
-    s->extended = {-1.2, -1.2, 1.2, 1.2};
-    s->height.set_geometry(s->extended, {8, 8});
-    for (float& h : s->height.h) h = 0.1f;
-    s->weight.set_geometry(s->extended, {8, 8});
-    for (float& w : s->weight.h) w = 0.5f;
-  }
+  const PatchSurface a = flat_surface(0.1f, 0.5f), b = flat_surface(0.1f, 0.5f);
   const PatchSurface* others[] = {&b};
   Eigen::Vector3d p[4];
   detail::blended_stencil(a, others, 0.25, -0.5, 0.125, p);
