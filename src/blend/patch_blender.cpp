@@ -300,11 +300,14 @@ void PatchBlender::blend(std::span<const Eigen::Vector3d> x, const PatchSurface&
   for (size_t q = 0; q < cover.neighbours(); ++q) {
     const std::span<const uint32_t> points = cover.of(q);
     const double* rec = contribution_.data() + 4 * size_t(cover.offsets[q]);
+    // Without branches (which side a test falls on is close to a coin toss): a point's flag is
+    // the OR of its tests, whatever their order, and a contribution not kept (weight 0) never
+    // passes the weight test.
     for (size_t i = 0; i < points.size(); ++i, rec += 4) {
       const uint32_t k = points[i];
-      if (refit_[k] || !(rec[0] > 0)) continue;
-      const Eigen::Vector3d nrm(rec[1], rec[2], rec[3]);
-      if (rec[0] > 0.05 * wsum[k] && nrm.dot(out[k].normal) < p.cos_limit) refit_[k] = 1;
+      const Eigen::Vector3d& b = out[k].normal;
+      const double dot = (rec[1] * b[0] + rec[2] * b[1]) + rec[3] * b[2];  // Eigen's order
+      refit_[k] |= uint8_t((rec[0] > 0.05 * wsum[k]) & (dot < p.cos_limit));
     }
   }
   bool any_refit = false;
