@@ -96,6 +96,19 @@ void BlendWeightBuilder::build(std::span<const Eigen::Vector2d> interior_uv,
   // summing every tap of every cell.)
   double full = 0;
   for (const float k : kernel_u_) full += k * 1.f;
+  // Every tap is a multiple of the smallest tap's unit in the last place, 2^(e - 23) for a
+  // smallest tap in [2^e, 2^(e+1)); a sum of taps is then a whole multiple of it, and below
+  // 2 it is exact in a double when 2^(e - 23) * 2^53 >= 2, i.e. e >= -29. Then every partial
+  // sum of the row pass is exact, in whatever order it is taken.
+  float smallest = kernel_u_.empty() ? 0.f : kernel_u_[0];
+  for (const float k : kernel_u_) smallest = std::min(smallest, k);
+  const bool exact_row_sums = prefix_sums_ && smallest >= 0x1p-29f && full < 2.0;
+  if (exact_row_sums) {
+    cumulative_.resize(kernel_u_.size() + 1);
+    cumulative_[0] = 0.0;
+    for (size_t t = 0; t < kernel_u_.size(); ++t)
+      cumulative_[t + 1] = cumulative_[t] + double(kernel_u_[t]);
+  }
   ones_.resize(size_t(nu) + 1);
   partial_.resize(size_t(nu));
   for (int j = 0; j < nv; ++j) {
@@ -122,6 +135,36 @@ void BlendWeightBuilder::build(std::span<const Eigen::Vector2d> interior_uv,
         partial_[i] = 1;
         any_partial = true;
       }
+    }
+    if (any_partial && exact_row_sums) {
+      // A partial cell's sum is the sum of the taps over the covered cells in its window, and
+      // every partial sum of taps is exact (see exact_row_sums), so it can be taken run by run
+      // of covered cells, as differences of the kernel's prefix sums: the same value, hence
+      // the same bits, as adding the taps one by one.
+      runs_.clear();
+      for (int i = 0; i < nu;) {
+        if (row[i] == 0.f) {
+          ++i;
+          continue;
+        }
+        int e = i;
+        while (e < nu && row[e] != 0.f) ++e;
+        runs_.emplace_back(i, e);
+        i = e;
+      }
+      size_t first = 0;  // the first run that ends after the window's start
+      for (int i = 0; i < nu; ++i) {
+        if (!partial_[i]) continue;
+        const int w0 = i - ku, w1 = i + ku + 1;  // the window [w0, w1), before clipping
+        while (first < runs_.size() && runs_[first].second <= w0) ++first;
+        double sum = 0.0;
+        for (size_t r = first; r < runs_.size() && runs_[r].first < w1; ++r) {
+          const int s0 = std::max(runs_[r].first, w0), s1 = std::min(runs_[r].second, w1);
+          sum += cumulative_[size_t(s1 - w0)] - cumulative_[size_t(s0 - w0)];
+        }
+        acc_[i] = sum;
+      }
+      any_partial = false;
     }
     // Each run of partial cells sums its taps in ascending order, tap by tap over the run (no
     // bounds test inside, so the loops vectorise across cells), as a plain per-cell loop would.

@@ -1,2 +1,3 @@
 specstream_add_test(test_blend_stencil SOURCES stencil_test.cpp LINK specstream_blend)
 specstream_add_test(test_blend_patch_blender SOURCES patch_blender_test.cpp LINK specstream_blend)
+specstream_add_test(test_blend_weight SOURCES blend_weight_test.cpp LINK specstream_blend)

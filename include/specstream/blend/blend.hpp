@@ -17,6 +17,7 @@
 #include <Eigen/Core>
 #include <cstdint>
 #include <span>
+#include <utility>
 #include <vector>
 
 #include "specstream/sda/sda.hpp"
@@ -42,12 +43,18 @@ class BlendWeightBuilder {
   void build(std::span<const Eigen::Vector2d> interior_uv, const sda::Rect2& interior,
              const sda::Rect2& extended, double overlap, double spacing, sda::GridSize min_size,
              sda::HeightGrid& weight);
+  // The row pass takes a cell's sum run by run of covered cells where the sums are exact (the
+  // same bits); off, tap by tap everywhere (the tests compare the two).
+  void use_prefix_sums(bool on) { prefix_sums_ = on; }
 
  private:
+  bool prefix_sums_ = true;
   std::vector<float> mask_, tmp_;
   std::vector<double> acc_;
   std::vector<uint32_t> ones_;    // per mask row: prefix counts of covered cells
   std::vector<uint8_t> partial_;  // per cell of a row: its window is neither all 0 nor all 1
+  std::vector<double> cumulative_;         // the row kernel's prefix sums (exact)
+  std::vector<std::pair<int, int>> runs_;  // a mask row's runs of covered cells [a, b)
   std::vector<float> kernel_u_, kernel_v_;
 };
 
