@@ -314,13 +314,14 @@ void PatchBlender::blend(std::span<const Eigen::Vector3d> x, const PatchSurface&
   for (size_t k = 0; k < n; ++k) any_refit |= refit_[k] && out[k].patches > 1;
   if (!any_refit) return;
 
-  // The refit: blend_point's tangent plane of the blended surface, from its stencil.
+  // The refit: blend_point's tangent plane of the blended surface, from its stencil (on the
+  // instruction set of the passes above, so that a test pinning one path tests it whole).
   point_others();
   const double d = std::max(home.spacing, 1e-12);
   for (size_t k = 0; k < n; ++k) {
     if (!refit_[k] || out[k].patches <= 1) continue;
     Eigen::Vector3d at[4];
-    detail::blended_stencil(home, others_of(k), p.l.f[kU][k], p.l.f[kV][k], d, at);
+    detail::blended_stencil(home, others_of(k), p.l.f[kU][k], p.l.f[kV][k], d, at, isa);
     Eigen::Vector3d nrm = (at[0] - at[1]).cross(at[2] - at[3]);
     if (nrm.squaredNorm() > 0) {
       nrm.normalize();

@@ -15,7 +15,8 @@
 
 namespace specstream::blend::detail {
 
-enum class StencilPath { kAuto, kBaseline, kAvx2 };
+// (The patch blender's choice of instruction set, which it hands on to its refits.)
+using StencilPath = PatchBlender::Isa;
 bool stencil_avx2_available();
 
 // (kAvx2 requires stencil_avx2_available().)

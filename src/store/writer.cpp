@@ -103,14 +103,16 @@ struct StoreWriter::Impl {
     size_t next = 0;  // the first slot not yet written (guarded by `writing`)
     auto write_ready = [&] {
       while (true) {
+        size_t k;
         {
           std::unique_lock lock(writing, std::try_to_lock);
           if (!lock.owns_lock()) return;  // the holder re-checks after it lets go
           while (next < n && ready[next].load(std::memory_order_acquire)) write_slot(b, next++);
+          k = next;
         }
         // A slot that became ready while this thread held the lock, and whose thread found it
-        // held, is this thread's to write.
-        if (!(next_is_ready(ready.get(), n, next, writing))) return;
+        // held, is this thread's to write (or the next holder's: trying again is harmless).
+        if (!(k < n && ready[k].load(std::memory_order_acquire))) return;
       }
     };
     tbb::parallel_for(size_t(0), n, [&](size_t s) {
@@ -130,12 +132,6 @@ struct StoreWriter::Impl {
     // Every slot is compressed: the ones the threads left are written here.
     std::lock_guard lock(writing);
     while (next < n) write_slot(b, next++);
-  }
-
-  static bool next_is_ready(const std::atomic<bool>* ready, size_t n, const size_t& next,
-                            std::mutex& writing) {
-    std::lock_guard lock(writing);
-    return next < n && ready[next].load(std::memory_order_acquire);
   }
 
   // Appends slot s (compressed) to the file as the next chunk. The store's id comes from the
