@@ -59,6 +59,14 @@ static_assert(detail::kPartitionRecordMaxBytes <= sizeof(Point),
               "a chunk's partition records take no more room than its points");
 static_assert(std::is_trivially_copyable_v<Rec>, "records are read and written as bytes");
 
+// A point inside a median interval as a split pass keeps it: the split needs its position and
+// index only.
+struct PosRec {
+  PointPosition pt;
+  uint64_t idx;
+};
+static_assert(sizeof(PosRec) == 32);
+
 struct Key {
   double x;
   uint64_t idx;
@@ -74,7 +82,7 @@ inline bool after(const Key& a, const Key& b) {
   return (b.x > a.x) | ((b.x == a.x) & (b.idx > a.idx));
 }
 inline auto by_key(int axis) {
-  return [axis](const Rec& a, const Rec& b) {
+  return [axis](const auto& a, const auto& b) {
     return a.pt.p[axis] < b.pt.p[axis] || (a.pt.p[axis] == b.pt.p[axis] && a.idx < b.idx);
   };
 }
@@ -329,6 +337,61 @@ class RecWriter {
   int fd_ = -1;
   uint64_t size_ = 0, written_ = 0;
   fileio::StreamingHash hash_;
+};
+
+// A copy of the input's positions as its chunks keep them (float32 offsets from the chunk's
+// origin, x[n] y[n] z[n], 12 bytes a point, uncompressed), written by the first split pass of
+// a process and read by the passes after it. From the input store a pass pays, per chunk, an
+// xxHash64 of all its compressed attributes, an LZ4 decompression and a byte-plane unshuffle;
+// from the copy, a read of the positions alone and their XXH3. A chunk's bytes sit at 12 times
+// its first point's index, so the workers write and read chunks in any order. The copy belongs
+// to the process (a resumed build makes its own): nothing is journaled about it.
+class PositionCopy {
+ public:
+  ~PositionCopy() { close(); }
+  void create(const std::string& path, uint64_t chunks) {
+    close();
+    path_ = path;
+    fd_ = fileio::open_for_write(path_, O_TRUNC, 0600);
+    hash_.assign(chunks, 0);
+    ready_ = false;
+  }
+  bool writing() const { return fd_ >= 0 && !ready_; }
+  bool ready() const { return ready_; }
+  // Every chunk is written: from now on the passes read.
+  void finish() {
+    if (fd_ < 0) return;
+    fileio::close_fd(fd_);
+    fd_ = fileio::open_for_read(path_);
+    ready_ = true;
+  }
+  void write(uint64_t chunk, uint64_t first_point, const std::vector<float>& xyz) {
+    fileio::pwrite_all(fd_, xyz.data(), xyz.size() * sizeof(float), first_point * kBytes, path_);
+    hash_[chunk] = xxh3(xyz.data(), xyz.size() * sizeof(float));
+  }
+  void read(uint64_t chunk, uint64_t first_point, size_t n, std::vector<float>& xyz) const {
+    xyz.resize(3 * n);
+    fileio::pread_all(fd_, xyz.data(), xyz.size() * sizeof(float), first_point * kBytes, path_);
+    if (xxh3(xyz.data(), xyz.size() * sizeof(float)) != hash_[chunk])
+      throw Error(path_ + ": the positions of chunk " + std::to_string(chunk) +
+                  " read back differ from those written (a disk or memory fault)");
+  }
+  // Closes and deletes the file.
+  void close() {
+    if (fd_ < 0) return;
+    ::close(fd_);
+    fd_ = -1;
+    ready_ = false;
+    std::error_code ec;
+    std::filesystem::remove(path_, ec);
+  }
+  static constexpr uint64_t kBytes = 3 * sizeof(float);
+
+ private:
+  std::string path_;
+  int fd_ = -1;
+  bool ready_ = false;
+  std::vector<uint64_t> hash_;
 };
 
 // A node of the streamed part of the top tree: split by passes over the input store, or
@@ -790,21 +853,47 @@ class Builder {
   // fn(points, n, first_index) for every chunk of the input store, chunks in parallel (in
   // the arena of budget_.workers threads, so the decode buffers stay within the budget), in
   // batches: between two, the pass reports progress and polls for an interrupt.
-  template <class Fn>
+  // The passes that split look at positions only (PointPosition: half the bytes of a Point to
+  // write and read again), from the position copy once a pass has written it; the
+  // whole-input terminal needs whole points.
+  void decode(uint64_t c, std::vector<Point>& buf) { in_.decode_chunk(c, buf); }
+  void decode(uint64_t c, std::vector<PointPosition>& buf) {
+    thread_local std::vector<float> xyz;
+    const store::ChunkInfo& info = in_.chunk_info(c);
+    if (copy_.ready()) {
+      copy_.read(c, info.first_point, info.point_count, xyz);
+    } else {
+      in_.decode_position_offsets(c, xyz);
+      if (copy_.writing()) copy_.write(c, info.first_point, xyz);
+    }
+    // As the store decodes them: origin + double(offset).
+    const size_t n = info.point_count;
+    buf.resize(n);
+    for (int k = 0; k < 3; ++k) {
+      const double o = info.origin[k];
+      const float* f = xyz.data() + size_t(k) * n;
+      for (size_t j = 0; j < n; ++j) buf[j].p[k] = o + double(f[j]);
+    }
+  }
+  template <class P = PointPosition, class Fn>
   void chunk_pass(Fn&& fn, bool count_items = true) {
     stats_points_read_ += in_.count();
-    stats.bytes_read += in_.compressed_bytes();
-    tbb::enumerable_thread_specific<std::vector<Point>> bufs;
+    constexpr bool positions = std::is_same_v<P, PointPosition>;
+    if (positions && !copy_.ready() && stage_ == kSplit)
+      copy_.create(temp_.path() + "/positions.bin", in_.chunk_count());
+    stats.bytes_read +=
+        positions && copy_.ready() ? in_.count() * PositionCopy::kBytes : in_.compressed_bytes();
+    tbb::enumerable_thread_specific<std::vector<P>> bufs;
     const uint64_t chunks = in_.chunk_count();
     const uint64_t batch = std::max<uint64_t>(8, 4 * uint64_t(budget_.workers));
     for (uint64_t c0 = 0; c0 < chunks; c0 += batch) {
       const uint64_t c1 = std::min(chunks, c0 + batch);
       arena_.execute([&] {
         tbb::parallel_for(tbb::blocked_range<uint64_t>(c0, c1, 1), [&](auto& r) {
-          std::vector<Point>& buf = bufs.local();
+          std::vector<P>& buf = bufs.local();
           for (uint64_t c = r.begin(); c != r.end(); ++c) {
-            in_.decode_chunk(c, buf);
-            fn(static_cast<const Point*>(buf.data()), buf.size(), in_.chunk_info(c).first_point);
+            decode(c, buf);
+            fn(static_cast<const P*>(buf.data()), buf.size(), in_.chunk_info(c).first_point);
           }
         });
       });
@@ -814,6 +903,7 @@ class Builder {
       }
       poll();
     }
+    if (positions && copy_.writing()) copy_.finish();
   }
   uint64_t chunk_first(uint64_t c) const {
     return c < in_.chunk_count() ? in_.chunk_info(c).first_point : in_.count();
@@ -839,7 +929,8 @@ class Builder {
   // core busy where one left it waiting (it was 85 % of the distribution's per-chunk loop).
   // (Which side a point falls on is a coin toss per level: the comparison is made without
   // branches, which the branch predictor would get wrong half the time.)
-  void descend_all(const Point* p, size_t m, uint64_t first, uint32_t* out) const {
+  template <class P>
+  void descend_all(const P* p, size_t m, uint64_t first, uint32_t* out) const {
     constexpr size_t kLanes = 16;
     const DescentNode* nodes = descent_.data();
     for (size_t i0 = 0; i0 < m; i0 += kLanes) {
@@ -864,7 +955,7 @@ class Builder {
   void node_pass(Fn&& fn) {
     refresh_descent();
     tbb::enumerable_thread_specific<std::vector<uint32_t>> bufs;
-    chunk_pass([&](const Point* p, size_t m, uint64_t first) {
+    chunk_pass([&](const PointPosition* p, size_t m, uint64_t first) {
       std::vector<uint32_t>& nodes = bufs.local();
       nodes.resize(m);
       descend_all(p, m, first, nodes.data());
@@ -893,7 +984,7 @@ class Builder {
       }
       return v;
     });
-    node_pass([&](const Point* p, size_t m, uint64_t, const uint32_t* nodes) {
+    node_pass([&](const PointPosition* p, size_t m, uint64_t, const uint32_t* nodes) {
       auto& v = accs.local();
       for (size_t i = 0; i < m; ++i) {
         const uint32_t o = nodes[i];
@@ -958,7 +1049,7 @@ class Builder {
       }
       return a;
     });
-    node_pass([&](const Point* p, size_t m, uint64_t first, const uint32_t* nodes) {
+    node_pass([&](const PointPosition* p, size_t m, uint64_t first, const uint32_t* nodes) {
       Acc& a = accs.local();
       for (size_t i = 0; i < m; ++i) {
         const uint64_t idx = first + i;
@@ -1091,8 +1182,8 @@ class Builder {
     std::vector<uint64_t> mid_at(G + 1, 0);
     for (size_t s = 0; s < G; ++s) mid_at[s + 1] = mid_at[s] + ivs[s].inside;
     const uint64_t inside_total = mid_at[G];
-    acct_.add(inside_total * sizeof(Rec));
-    std::vector<Rec> mid_area(inside_total);
+    acct_.add(inside_total * sizeof(PosRec));
+    std::vector<PosRec> mid_area(inside_total);
     std::unique_ptr<std::atomic<uint64_t>[]> mid_fill(new std::atomic<uint64_t>[G]);
     for (size_t s = 0; s < G; ++s) mid_fill[s].store(0, std::memory_order_relaxed);
     // Histograms only for the children that will be split by streaming passes (their counts
@@ -1115,7 +1206,7 @@ class Builder {
       }
       return a;
     });
-    node_pass([&](const Point* p, size_t m, uint64_t first, const uint32_t* nodes) {
+    node_pass([&](const PointPosition* p, size_t m, uint64_t first, const uint32_t* nodes) {
       SplitAcc& a = accs.local();
       for (size_t i = 0; i < m; ++i) {
         const uint64_t idx = first + i;
@@ -1127,7 +1218,7 @@ class Builder {
         const bool right = after(iv.hi, key);
         if (!(right | after(key, iv.lo))) {  // inside the interval (few points)
           const uint64_t at = mid_fill[size_t(s)].fetch_add(1, std::memory_order_relaxed);
-          if (at < iv.inside) mid_area[mid_at[size_t(s)] + at] = Rec{p[i], idx};
+          if (at < iv.inside) mid_area[mid_at[size_t(s)] + at] = PosRec{p[i], idx};
           continue;
         }
         const size_t side = 2 * size_t(s) + size_t(right);
@@ -1160,7 +1251,7 @@ class Builder {
       }
       if (mid_fill[s].load(std::memory_order_relaxed) != ivs[s].inside)
         throw Error("internal: median interval count changed between passes");
-      const std::span<Rec> mid(mid_area.data() + mid_at[s], ivs[s].inside);
+      const std::span<PosRec> mid(mid_area.data() + mid_at[s], ivs[s].inside);
       const int axis = open_[o].axis;
       const uint64_t n = open_[o].count, nl = n - n / 2;
       const uint64_t r = ranks[s] - ivs[s].below;
@@ -1198,7 +1289,7 @@ class Builder {
       d.child[0] = int32_t(open_.size() - 2);
       d.child[1] = int32_t(open_.size() - 1);
     }
-    acct_.sub(inside_total * sizeof(Rec));
+    acct_.sub(inside_total * sizeof(PosRec));
   }
 
   // ---- stage 1: the streamed splits ------------------------------------------------------
@@ -1227,6 +1318,7 @@ class Builder {
       }
       split_level();
     }
+    copy_.close();
     if (open_.size() == 1) {
       start_emit();
       return;
@@ -1251,7 +1343,7 @@ class Builder {
       for (int k = 0; k < 3; ++k) a.h[k].reset(mb.lo[k], mb.hi[k]);
       return a;
     });
-    chunk_pass([&](const Point* p, size_t m, uint64_t) {
+    chunk_pass([&](const PointPosition* p, size_t m, uint64_t) {
       Acc& a = accs.local();
       for (size_t i = 0; i < m; ++i) {
         a.box.add(p[i].p);
@@ -1492,7 +1584,7 @@ class Builder {
     core_.resize(d.count);  // (no fill: every record is read or made below)
     if (open_.size() == 1) {
       Rec* recs = core_.data();
-      chunk_pass(
+      chunk_pass<Point>(
           [&](const Point* p, size_t m, uint64_t first) {
             for (size_t i = 0; i < m; ++i) recs[first + i] = Rec{p[i], first + i};
           },
@@ -1817,6 +1909,7 @@ class Builder {
   // The state a checkpoint records.
   Stage stage_ = kSplit;
   uint64_t items_ = 0;
+  PositionCopy copy_;
   std::vector<uint32_t> level_;  // the nodes of the level being split by streaming passes
   uint64_t level_pos_ = 0;       // its first node not yet split (a group starts there)
   std::vector<Bucket> buckets_;  // the terminals' partition files, in open_ order
@@ -1937,7 +2030,7 @@ BlockTree build_blocks(const store::StoreReader& input, const std::string& outpu
     for (size_t k = 0; k < block_end.size(); ++k) block_end[k] = tree.nodes[tree.blocks[k]].end;
     struct Local {
       std::vector<Box3> boxes;
-      std::vector<Point> pts;
+      std::vector<PointPosition> pts;
     };
     tbb::enumerable_thread_specific<Local> locals([&] {
       return Local{std::vector<Box3>(block_end.size()), {}};
@@ -1946,7 +2039,7 @@ BlockTree build_blocks(const store::StoreReader& input, const std::string& outpu
     arena.execute([&] {
       tbb::parallel_for(uint64_t(0), out.chunk_count(), [&](uint64_t c) {
         Local& l = locals.local();
-        out.decode_chunk(c, l.pts);
+        out.decode_positions(c, l.pts);
         const uint64_t first = out.chunk_info(c).first_point;
         size_t b =
             size_t(std::upper_bound(block_end.begin(), block_end.end(), first) - block_end.begin());

@@ -339,6 +339,69 @@ void encode_raw(const Point* pts, uint32_t n, uint32_t attributes, bool shuffle,
   info.raw_size = static_cast<uint32_t>(raw.size());
 }
 
+namespace {
+
+// Float array `array`'s values for points [j0, j0 + m) of a chunk of n points, m <= kDecodeBlock,
+// from the raw layout (byte-plane shuffled or not; `plane` bytes per byte plane) into `vals`.
+// A loop the compiler vectorises (four byte planes -> floats).
+constexpr size_t kDecodeBlock = 1024;
+void gather_floats(const uint8_t* raw, size_t n, size_t plane, bool shuffle, uint32_t array,
+                   size_t j0, size_t m, float* vals) {
+  const size_t at = size_t(array) * n + j0;
+  if (!shuffle) {
+    std::memcpy(vals, raw + 4 * at, 4 * m);
+    return;
+  }
+  uint32_t u[kDecodeBlock];
+  const uint8_t *b0 = raw + at, *b1 = b0 + plane, *b2 = b1 + plane, *b3 = b2 + plane;
+  for (size_t j = 0; j < m; ++j)
+    u[j] = uint32_t(b0[j]) | uint32_t(b1[j]) << 8 | uint32_t(b2[j]) << 16 | uint32_t(b3[j]) << 24;
+  std::memcpy(vals, u, 4 * m);
+}
+
+[[noreturn]] void fail_non_finite(const std::string& path, const ChunkInfo& info, size_t j) {
+  // Only a crafted chunk (valid checksum) can get here.
+  fail(path, info.offset,
+       "chunk " + std::to_string(info.id) + ": point " + std::to_string(j) +
+           " decodes to a non-finite position");
+}
+
+}  // namespace
+
+void decode_raw_positions(const uint8_t* raw, const ChunkInfo& info, uint32_t attributes,
+                          bool shuffle, PointPosition* out, const std::string& path) {
+  const size_t n = info.point_count;
+  const size_t plane = size_t(float_arrays(attributes)) * n;
+  float vals[kDecodeBlock];
+  for (size_t j0 = 0; j0 < n; j0 += kDecodeBlock) {
+    const size_t m = std::min(n - j0, kDecodeBlock);
+    PointPosition* q = out + j0;
+    for (uint32_t k = 0; k < 3; ++k) {
+      gather_floats(raw, n, plane, shuffle, k, j0, m, vals);
+      for (size_t j = 0; j < m; ++j) q[j].p[k] = info.origin[k] + double(vals[j]);
+    }
+    for (size_t j = 0; j < m; ++j)
+      if (!(std::isfinite(q[j].p[0]) && std::isfinite(q[j].p[1]) && std::isfinite(q[j].p[2])))
+        fail_non_finite(path, info, j0 + j);
+  }
+}
+
+void decode_raw_position_offsets(const uint8_t* raw, const ChunkInfo& info, uint32_t attributes,
+                                 bool shuffle, float* xyz, const std::string& path) {
+  const size_t n = info.point_count;
+  const size_t plane = size_t(float_arrays(attributes)) * n;
+  for (size_t j0 = 0; j0 < n; j0 += kDecodeBlock) {
+    const size_t m = std::min(n - j0, kDecodeBlock);
+    for (uint32_t k = 0; k < 3; ++k)
+      gather_floats(raw, n, plane, shuffle, k, j0, m, xyz + k * n + j0);
+    for (size_t j = j0; j < j0 + m; ++j)
+      if (!(std::isfinite(info.origin[0] + double(xyz[j])) &&
+            std::isfinite(info.origin[1] + double(xyz[n + j])) &&
+            std::isfinite(info.origin[2] + double(xyz[2 * n + j]))))
+        fail_non_finite(path, info, j);
+  }
+}
+
 void decode_raw(const uint8_t* raw, const ChunkInfo& info, uint32_t attributes, bool shuffle,
                 Point* out, const std::string& path) {
   const size_t n = info.point_count;
@@ -347,22 +410,12 @@ void decode_raw(const uint8_t* raw, const ChunkInfo& info, uint32_t attributes, 
   const uint8_t* colour = raw + size_t(4) * fa * n;
   // In blocks of points whose output stays in the cache while every attribute array is read
   // into it (a whole chunk's points are megabytes: one sweep over them per attribute missed
-  // the cache on every point). Each array's block is first gathered into a small buffer by a
-  // loop the compiler vectorises (four byte planes -> floats), then spread over the points.
-  constexpr size_t kBlock = 1024;
+  // the cache on every point). Each array's block is first gathered into a small buffer, then
+  // spread over the points.
+  constexpr size_t kBlock = kDecodeBlock;
   float vals[kBlock];
   auto gather = [&](uint32_t array, size_t j0, size_t m) {
-    const size_t at = size_t(array) * n + j0;
-    if (!shuffle) {
-      std::memcpy(vals, raw + 4 * at, 4 * m);
-      return;
-    }
-    uint32_t u[kBlock];
-    const uint8_t *b0 = raw + at, *b1 = b0 + plane, *b2 = b1 + plane, *b3 = b2 + plane;
-    for (size_t j = 0; j < m; ++j)
-      u[j] = uint32_t(b0[j]) | uint32_t(b1[j]) << 8 | uint32_t(b2[j]) << 16 |
-             uint32_t(b3[j]) << 24;
-    std::memcpy(vals, u, 4 * m);
+    gather_floats(raw, n, plane, shuffle, array, j0, m, vals);
   };
   for (size_t j0 = 0; j0 < n; j0 += kBlock) {
     const size_t m = std::min(n - j0, kBlock);
@@ -378,10 +431,7 @@ void decode_raw(const uint8_t* raw, const ChunkInfo& info, uint32_t attributes, 
       for (size_t j = 0; j < m; ++j) q[j].p[k] = info.origin[k] + double(vals[j]);
     }
     for (size_t j = 0; j < m; ++j)
-      if (!finite_position(q[j]))  // only a crafted chunk (valid checksum) can get here
-        fail(path, info.offset,
-             "chunk " + std::to_string(info.id) + ": point " + std::to_string(j0 + j) +
-                 " decodes to a non-finite position");
+      if (!finite_position(q[j])) fail_non_finite(path, info, j0 + j);
     uint32_t a = 3;
     if (attributes & kAttrNormal) {
       for (uint32_t k = 0; k < 3; ++k) {

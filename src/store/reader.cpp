@@ -264,6 +264,30 @@ void StoreReader::decode_chunk(uint64_t i, std::vector<Point>& out) const {
   impl_->decode(i, raw, out.data());
 }
 
+void StoreReader::decode_positions(uint64_t i, std::vector<PointPosition>& out) const {
+  const Impl& m = *impl_;
+  const ChunkInfo& c = m.info(i);
+  out.resize(c.point_count);
+  thread_local std::vector<uint8_t> raw;
+  format::check_and_decompress(m.base + c.offset, c, m.manifest.store_id, m.manifest.chunks.size(),
+                               m.points_path, raw);
+  format::decode_raw_positions(raw.data(), c, m.manifest.attributes,
+                               (m.manifest.flags & format::kFlagShuffle) != 0, out.data(),
+                               m.points_path);
+}
+
+void StoreReader::decode_position_offsets(uint64_t i, std::vector<float>& xyz) const {
+  const Impl& m = *impl_;
+  const ChunkInfo& c = m.info(i);
+  xyz.resize(size_t(3) * c.point_count);
+  thread_local std::vector<uint8_t> raw;
+  format::check_and_decompress(m.base + c.offset, c, m.manifest.store_id, m.manifest.chunks.size(),
+                               m.points_path, raw);
+  format::decode_raw_position_offsets(raw.data(), c, m.manifest.attributes,
+                                      (m.manifest.flags & format::kFlagShuffle) != 0, xyz.data(),
+                                      m.points_path);
+}
+
 void StoreReader::for_each_chunk(const std::function<void(const ChunkView&)>& fn) const {
   std::vector<Point> points;
   std::vector<uint8_t> raw;

@@ -8,6 +8,7 @@
 #include <unistd.h>
 
 #include <atomic>
+#include <bit>
 #include <chrono>
 #include <cmath>
 #include <cstdio>
@@ -226,6 +227,44 @@ TEST(StoreRoundTrip, ChunkBoundariesAndAttributes) {
           EXPECT_EQ(r.chunk_info(i).point_count, i + 1 < r.chunk_count() ? 7u : n - 7 * i);
         check_round_trip(dir, pts, attrs);
       }
+    }
+  }
+}
+
+// The positions-only decodes give exactly the doubles of the whole decode, for every layout.
+TEST(StoreRoundTrip, PositionsAloneAreTheDecodedPositions) {
+  for (uint32_t attrs : {0u, uint32_t(kAttrNormal), uint32_t(kAttrNormal | kAttrColor), kAll}) {
+    for (bool shuffle : {false, true}) {
+      SCOPED_TRACE("attrs " + std::to_string(attrs) + " shuffle " + std::to_string(shuffle));
+      const auto pts = make_points(5000, attrs + 3);
+      const std::string dir = fresh("pos");
+      WriterOptions opt;
+      opt.chunk_points = 1500;  // the last chunk part-filled
+      opt.shuffle = shuffle;
+      write_store(dir, pts, attrs, opt);
+      StoreReader r(dir);
+      std::vector<Point> whole;
+      std::vector<PointPosition> alone;
+      std::vector<float> offsets;
+      uint64_t compared = 0;
+      for (uint64_t c = 0; c < r.chunk_count(); ++c) {
+        r.decode_chunk(c, whole);
+        r.decode_positions(c, alone);
+        r.decode_position_offsets(c, offsets);
+        const size_t n = whole.size();
+        ASSERT_EQ(alone.size(), n);
+        ASSERT_EQ(offsets.size(), 3 * n);
+        for (size_t j = 0; j < n; ++j)
+          for (int k = 0; k < 3; ++k) {
+            ASSERT_EQ(std::bit_cast<uint64_t>(alone[j].p[k]),
+                      std::bit_cast<uint64_t>(whole[j].p[k]));
+            const double from_offset =
+                r.chunk_info(c).origin[k] + double(offsets[size_t(k) * n + j]);
+            ASSERT_EQ(std::bit_cast<uint64_t>(from_offset), std::bit_cast<uint64_t>(whole[j].p[k]));
+            ++compared;
+          }
+      }
+      EXPECT_EQ(compared, 3u * pts.size());
     }
   }
 }

@@ -25,6 +25,12 @@ struct Point {
   uint8_t flags = 0;  // per-point scratch bits for algorithms; never persisted
 };
 
+// A point's position alone: what passes that look at nothing else decode (a third of a Point's
+// bytes to write and read again).
+struct PointPosition {
+  double p[3] = {0, 0, 0};
+};
+
 inline bool finite_position(const Point& q) {
   return std::isfinite(q.p[0]) && std::isfinite(q.p[1]) && std::isfinite(q.p[2]);
 }

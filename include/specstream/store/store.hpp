@@ -202,6 +202,11 @@ class StoreReader {
   std::shared_ptr<const DecodedChunk> chunk(uint64_t i) const;
   // Decodes into `out` (resized), bypassing the cache: for one-pass streaming.
   void decode_chunk(uint64_t i, std::vector<Point>& out) const;
+  // The positions alone (the same doubles decode_chunk gives), checked the same way.
+  void decode_positions(uint64_t i, std::vector<PointPosition>& out) const;
+  // The positions as the chunk keeps them: float32 offsets from chunk_info(i).origin, x[n] then
+  // y[n] then z[n] (resized to 3 n); origin + double(offset) is the decoded position.
+  void decode_position_offsets(uint64_t i, std::vector<float>& xyz) const;
   // Every chunk in order through one reused buffer (the cache is not touched).
   void for_each_chunk(const std::function<void(const ChunkView&)>& fn) const;
   // Checks and decodes every chunk; reports all damaged ones instead of stopping at the first.
