@@ -38,6 +38,7 @@
 #include <span>
 #include <type_traits>
 
+#include "histogram.hpp"
 #include "partition_record.hpp"
 #include "specstream/bsp/bsp_tree.hpp"
 #include "specstream/core/blob.hpp"
@@ -49,6 +50,12 @@
 
 namespace specstream::bsp {
 namespace {
+
+using detail::CountHistogram;
+using detail::Histogram;
+using detail::kBins;
+using detail::merge_hist;
+using detail::with_bin_ends;
 
 struct Rec {
   Point pt;
@@ -87,48 +94,8 @@ inline auto by_key(int axis) {
   };
 }
 
-constexpr uint32_t kBins = 256;
 // In-core nodes at least this large split their two children in parallel.
 constexpr uint64_t kParallelSplitPoints = 1u << 16;
-
-// Histogram of values in [a, b] with a monotone bin function (so the k-th smallest value lies
-// in the bin where the cumulative count passes k) and the exact min/max value per bin (so a
-// refinement can restart on an interval whose ends are values that occur). A bin's count, min
-// and max sit side by side: a split pass adds every point to three histograms of each of its
-// node's children, and with many nodes per pass these arrays outgrow the caches, so one add
-// should touch one cache line, not three.
-template <class T>
-struct Histogram {
-  struct Bin {
-    uint64_t count;
-    T mn, mx;
-  };
-  T a{}, b{};
-  double scale = 0;
-  std::vector<Bin> bins;
-
-  void reset(T lo, T hi) {
-    a = lo;
-    b = hi;
-    scale = hi > lo ? double(kBins) / double(hi - lo) : 0.0;
-    bins.assign(kBins, Bin{0, std::numeric_limits<T>::max(), std::numeric_limits<T>::lowest()});
-  }
-  uint32_t bin(T v) const {
-    if (!(v > a)) return 0;
-    if (v >= b) return kBins - 1;
-    // v > a, so t >= 0; an infinite scale (tiny range) saturates to the last bin.
-    const double t = double(v - a) * scale;
-    return t >= double(kBins - 1) ? kBins - 1 : uint32_t(t);
-  }
-  void add(T v) {
-    Bin& x = bins[bin(v)];
-    ++x.count;
-    x.mn = std::min(x.mn, v);
-    x.mx = std::max(x.mx, v);
-  }
-  static uint64_t bytes() { return kBins * sizeof(Bin); }
-};
-static_assert(sizeof(Histogram<double>::Bin) == sizeof(uint64_t) + 2 * sizeof(double));
 
 // Running account of the buffers charged against memory_bytes.
 struct Accounting {
@@ -416,7 +383,7 @@ struct Interval {
 struct SideAcc {
   uint64_t count = 0;
   Box3 box;
-  Histogram<double> h[3];
+  CountHistogram h[3];
 };
 
 // What one worker gathers in a split pass: per node of the group two sides. (The records
@@ -424,17 +391,6 @@ struct SideAcc {
 struct SplitAcc {
   std::vector<SideAcc> side;
 };
-
-template <class T>
-void merge_hist(Histogram<T>& into, const Histogram<T>& h) {
-  for (uint32_t i = 0; i < kBins; ++i) {
-    auto& x = into.bins[i];
-    const auto& y = h.bins[i];
-    x.count += y.count;
-    x.mn = std::min(x.mn, y.mn);
-    x.mx = std::max(x.mx, y.mx);
-  }
-}
 
 // Stages of a build, in order; a checkpoint records the stage it was made in.
 enum Stage : uint32_t { kSplit = 1, kDistribute = 2, kEmit = 3, kCommitted = 4 };
@@ -1278,7 +1234,7 @@ class Builder {
         c.axis = c.box.longest_axis();
         c.terminal = is_terminal(c.count);
         if (hist_of[2 * s + size_t(side)] && !c.terminal) {
-          c.hist = std::move(sides[side].h[c.axis]);
+          c.hist = with_bin_ends(sides[side].h[c.axis], c.box.lo[c.axis], c.box.hi[c.axis]);
           c.has_hist = true;
         }
         open_.push_back(std::move(c));
