@@ -1518,6 +1518,7 @@ class Builder {
 
   void emit_stage() {
     for (; term_ < dfs_.size();) {
+      if (term_ + 1 < dfs_.size()) prefetch(dfs_[term_ + 1]);
       emit_terminal(dfs_[term_]);
       ++term_;
       if (term_ < dfs_.size()) {
@@ -1529,6 +1530,16 @@ class Builder {
     out_.reset();
     stage_ = kCommitted;
     checkpoint();
+  }
+
+  // Asks the kernel to read the next terminal's partition file while this one is ordered
+  // (its pages may have left the page cache since the distribution wrote them).
+  void prefetch(const Terminal& t) const {
+    if (open_.size() == 1) return;
+    const int fd = ::open(bucket_path(t.open).c_str(), O_RDONLY | O_CLOEXEC);
+    if (fd < 0) return;  // (load_terminal reports a missing file)
+    (void)::posix_fadvise(fd, 0, 0, POSIX_FADV_WILLNEED);
+    ::close(fd);
   }
 
   // Reads a terminal's records into the core area: the input store itself when it is the
