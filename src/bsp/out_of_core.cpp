@@ -7,7 +7,7 @@
 // holds for the tight boxes (min/max are exact), so the output is a function of the input.
 //
 // Temporary partition files hold compact records (partition_record.hpp: the point as the
-// input store keeps it, 32 or 40 bytes, and its index); in core a record is the decoded point
+// input store keeps it and its index, 28 or 36 bytes); in core a record is the decoded point
 // and its index (56 bytes). The distribution pass appends every point to its terminal's file,
 // chunk by chunk in the order the workers finish them; the block emitted from a file does not
 // depend on that order, nor on which path (streamed or in core) produced it: a block is sorted

@@ -1,6 +1,6 @@
 // The records of the out-of-core BSP build's temporary partition files: one point of the input
-// store in 32 bytes (40 when the store has intensity or colour), instead of the 56 bytes of a
-// decoded point and its index.
+// store in 28 bytes (36 when the store has intensity or colour; 4 more each when the store
+// holds more than 2^32 points), instead of the 56 bytes of a decoded point and its index.
 //
 // The partition files are written once and read once per build, and at hundreds of millions
 // of points they are the build's largest I/O (11 GB at 200 M points in the 56-byte form,
@@ -11,11 +11,15 @@
 // so it gives back the very doubles the passes saw: the tree, and every byte built from the
 // records, are the same as with full records.
 //
-//   bytes  0.. 7  index of the point in the input store (uint64)
-//          8..19  position - chunk origin (3 x float32)
-//         20..31  normal (3 x float32)
-//         32..35  intensity (float32)             \ only when the store has intensity
-//         36..38  colour (3 x uint8), 39: zero      / or colour
+//   bytes  0.. 3  index of the point in the input store (uint32; 0..7, uint64, when the store
+//                 holds more than 2^32 points, and every offset below 4 more)
+//          4..15  position - chunk origin (3 x float32)
+//         16..27  normal (3 x float32)
+//         28..31  intensity (float32)             \ only when the store has intensity
+//         32..34  colour (3 x uint8), 35: zero      / or colour
+//
+// (The index took 8 bytes until 2026-12; the distribution pass writes these files at the disk's
+// pace, and 4 bytes of 32 are an eighth of its writes.)
 #pragma once
 
 #include <algorithm>
@@ -34,8 +38,12 @@ namespace specstream::bsp::detail {
 
 constexpr size_t kPartitionRecordMaxBytes = 40;
 
-inline size_t partition_record_bytes(uint32_t attributes) {
-  return (attributes & (kAttrIntensity | kAttrColor)) ? 40 : 32;
+inline size_t partition_record_bytes(uint32_t attributes, bool wide_index) {
+  return (wide_index ? 8 : 4) + ((attributes & (kAttrIntensity | kAttrColor)) ? 32 : 24);
+}
+// Whether a store's point indices need 8 bytes.
+inline bool needs_wide_index(uint64_t points) {
+  return points > (uint64_t(1) << 32);
 }
 
 // The float32 offset g from `origin` with origin + double(g) == p exactly, for a p that is
@@ -59,9 +67,18 @@ inline bool float_offset(double p, double origin, float& g) {
 
 class PartitionCodec {
  public:
+  // `wide_index`: 8-byte indices (what a store of more than 2^32 points needs; a test may ask
+  // for them on any store).
   explicit PartitionCodec(const store::StoreReader& in)
-      : bytes_(partition_record_bytes(in.attributes())),
+      : PartitionCodec(in, needs_wide_index(in.count())) {}
+  PartitionCodec(const store::StoreReader& in, bool wide_index)
+      : wide_(wide_index),
+        at_(wide_index ? 8 : 4),
+        bytes_(partition_record_bytes(in.attributes(), wide_index)),
         chunk_points_(std::max<uint64_t>(1, in.chunk_points())) {
+    if (!wide_index && needs_wide_index(in.count()))
+      throw Error("internal: 4-byte partition indices for a store of " +
+                  std::to_string(in.count()) + " points");
     const uint64_t chunks = in.chunk_count();
     origins_.resize(3 * chunks);
     first_.resize(chunks);
@@ -93,27 +110,38 @@ class PartitionCodec {
       if (!float_offset(p.p[k], o[k], rel[k]))
         throw Error("internal: point " + std::to_string(idx) +
                     " is not a float offset from its chunk's origin");
-    std::memcpy(out, &idx, 8);
-    std::memcpy(out + 8, rel, 12);
-    std::memcpy(out + 20, p.n, 12);
-    if (bytes_ > 32) {
-      std::memcpy(out + 32, &p.intensity, 4);
-      std::memcpy(out + 36, p.rgb, 3);
-      out[39] = std::byte{0};
+    if (wide_) {
+      std::memcpy(out, &idx, 8);
+    } else {
+      const auto narrow = uint32_t(idx);
+      std::memcpy(out, &narrow, 4);
+    }
+    std::memcpy(out + at_, rel, 12);
+    std::memcpy(out + at_ + 12, p.n, 12);
+    if (bytes_ > at_ + 24) {
+      std::memcpy(out + at_ + 24, &p.intensity, 4);
+      std::memcpy(out + at_ + 28, p.rgb, 3);
+      out[at_ + 31] = std::byte{0};
     }
   }
 
   // The point and index a record holds (the fields the store lacks are zero, as decoded).
   void decode(const std::byte* in, Point& p, uint64_t& idx) const {
-    std::memcpy(&idx, in, 8);
+    if (wide_) {
+      std::memcpy(&idx, in, 8);
+    } else {
+      uint32_t narrow;
+      std::memcpy(&narrow, in, 4);
+      idx = narrow;
+    }
     float rel[3];
-    std::memcpy(rel, in + 8, 12);
+    std::memcpy(rel, in + at_, 12);
     const double* o = origins_.empty() ? kZero : &origins_[3 * chunk_of(idx)];
     for (int k = 0; k < 3; ++k) p.p[k] = o[k] + double(rel[k]);
-    std::memcpy(p.n, in + 20, 12);
-    if (bytes_ > 32) {
-      std::memcpy(&p.intensity, in + 32, 4);
-      std::memcpy(p.rgb, in + 36, 3);
+    std::memcpy(p.n, in + at_ + 12, 12);
+    if (bytes_ > at_ + 24) {
+      std::memcpy(&p.intensity, in + at_ + 24, 4);
+      std::memcpy(p.rgb, in + at_ + 28, 3);
     } else {
       p.intensity = 0;
       p.rgb[0] = p.rgb[1] = p.rgb[2] = 0;
@@ -123,6 +151,8 @@ class PartitionCodec {
 
  private:
   static constexpr double kZero[3] = {0, 0, 0};
+  bool wide_;
+  size_t at_;  // where the position starts: after the index
   size_t bytes_;
   uint64_t chunk_points_;
   bool regular_ = true;

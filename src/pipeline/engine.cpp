@@ -1224,7 +1224,7 @@ nlohmann::ordered_json job_json(const JobSpec& spec, const InputFingerprint& fp)
 }
 
 // Rough bytes each remaining phase leaves on disk per point (measured on generated scans:
-// stores ~13-20 B/point compressed, BSP partition files 32-40 B/point at the widest moment,
+// stores ~13-20 B/point compressed, BSP partition files 28-36 B/point at the widest moment,
 // patch records ~25 B/point, binary PLY with normals 36 B/point).
 uint64_t disk_estimate(uint64_t points, const Journal& j, bool file_input, bool output) {
   double per = 0;

@@ -96,32 +96,36 @@ TEST(PartitionRecord, EveryPointOfAStoreSurvivesEncodeAndDecode) {
       w.commit();
     }
     store::StoreReader in(path);
-    const PartitionCodec codec(in);
-    EXPECT_EQ(codec.bytes(), extras ? 40u : 32u);
-    std::vector<Point> chunk;
-    std::vector<std::byte> rec(codec.bytes());
-    uint64_t checked = 0;
-    for (uint64_t c = 0; c < in.chunk_count(); ++c) {
-      in.decode_chunk(c, chunk);
-      const uint64_t first = in.chunk_info(c).first_point;
-      EXPECT_EQ(codec.chunk_of(first), c);
-      for (size_t i = 0; i < chunk.size(); ++i) {
-        const Point& q = chunk[i];
-        codec.encode(q, first + i, codec.chunk_of(first + i), rec.data());
-        Point back;
-        back.flags = 7;
-        uint64_t idx = 0;
-        codec.decode(rec.data(), back, idx);
-        ASSERT_EQ(idx, first + i);
-        ASSERT_EQ(std::memcmp(back.p, q.p, sizeof q.p), 0) << "point " << idx;
-        ASSERT_EQ(std::memcmp(back.n, q.n, sizeof q.n), 0) << "point " << idx;
-        ASSERT_EQ(std::memcmp(&back.intensity, &q.intensity, 4), 0) << "point " << idx;
-        ASSERT_EQ(std::memcmp(back.rgb, q.rgb, 3), 0) << "point " << idx;
-        ASSERT_EQ(back.flags, 0);
-        ++checked;
+    for (bool wide : {false, true}) {
+      SCOPED_TRACE(wide ? "8-byte indices" : "4-byte indices");
+      const PartitionCodec codec(in, wide);
+      EXPECT_EQ(codec.bytes(), (extras ? 32u : 24u) + (wide ? 8u : 4u));
+      std::vector<Point> chunk;
+      std::vector<std::byte> rec(codec.bytes());
+      uint64_t checked = 0;
+      for (uint64_t c = 0; c < in.chunk_count(); ++c) {
+        in.decode_chunk(c, chunk);
+        const uint64_t first = in.chunk_info(c).first_point;
+        EXPECT_EQ(codec.chunk_of(first), c);
+        for (size_t i = 0; i < chunk.size(); ++i) {
+          const Point& q = chunk[i];
+          codec.encode(q, first + i, codec.chunk_of(first + i), rec.data());
+          Point back;
+          back.flags = 7;
+          uint64_t idx = 0;
+          codec.decode(rec.data(), back, idx);
+          ASSERT_EQ(idx, first + i);
+          ASSERT_EQ(std::memcmp(back.p, q.p, sizeof q.p), 0) << "point " << idx;
+          ASSERT_EQ(std::memcmp(back.n, q.n, sizeof q.n), 0) << "point " << idx;
+          ASSERT_EQ(std::memcmp(&back.intensity, &q.intensity, 4), 0) << "point " << idx;
+          ASSERT_EQ(std::memcmp(back.rgb, q.rgb, 3), 0) << "point " << idx;
+          ASSERT_EQ(back.flags, 0);
+          ++checked;
+        }
       }
+      EXPECT_EQ(checked, pts.size());
     }
-    EXPECT_EQ(checked, pts.size());
+    EXPECT_EQ(PartitionCodec(in).bytes(), extras ? 36u : 28u);  // a store of 2^32 points or fewer
     if (extras) {
       EXPECT_NE(pts[10].intensity, 0.0f);
     }
