@@ -107,12 +107,17 @@ struct StoreReader::Impl {
     return manifest.chunks[i];
   }
 
-  void decode(uint64_t i, std::vector<uint8_t>& raw, Point* out) const {
+  // Chunk i's raw layout in `raw`, checked; its info.
+  const ChunkInfo& decompress(uint64_t i, std::vector<uint8_t>& raw) const {
     const ChunkInfo& c = info(i);
     format::check_and_decompress(base + c.offset, c, manifest.store_id, manifest.chunks.size(),
                                  points_path, raw);
-    format::decode_raw(raw.data(), c, manifest.attributes,
-                       (manifest.flags & format::kFlagShuffle) != 0, out, points_path);
+    return c;
+  }
+  bool shuffled() const { return (manifest.flags & format::kFlagShuffle) != 0; }
+  void decode(uint64_t i, std::vector<uint8_t>& raw, Point* out) const {
+    const ChunkInfo& c = decompress(i, raw);
+    format::decode_raw(raw.data(), c, manifest.attributes, shuffled(), out, points_path);
   }
 };
 
@@ -266,26 +271,20 @@ void StoreReader::decode_chunk(uint64_t i, std::vector<Point>& out) const {
 
 void StoreReader::decode_positions(uint64_t i, std::vector<PointPosition>& out) const {
   const Impl& m = *impl_;
-  const ChunkInfo& c = m.info(i);
-  out.resize(c.point_count);
   thread_local std::vector<uint8_t> raw;
-  format::check_and_decompress(m.base + c.offset, c, m.manifest.store_id, m.manifest.chunks.size(),
-                               m.points_path, raw);
-  format::decode_raw_positions(raw.data(), c, m.manifest.attributes,
-                               (m.manifest.flags & format::kFlagShuffle) != 0, out.data(),
+  const ChunkInfo& c = m.decompress(i, raw);
+  out.resize(c.point_count);
+  format::decode_raw_positions(raw.data(), c, m.manifest.attributes, m.shuffled(), out.data(),
                                m.points_path);
 }
 
 void StoreReader::decode_position_offsets(uint64_t i, std::vector<float>& xyz) const {
   const Impl& m = *impl_;
-  const ChunkInfo& c = m.info(i);
-  xyz.resize(size_t(3) * c.point_count);
   thread_local std::vector<uint8_t> raw;
-  format::check_and_decompress(m.base + c.offset, c, m.manifest.store_id, m.manifest.chunks.size(),
-                               m.points_path, raw);
-  format::decode_raw_position_offsets(raw.data(), c, m.manifest.attributes,
-                                      (m.manifest.flags & format::kFlagShuffle) != 0, xyz.data(),
-                                      m.points_path);
+  const ChunkInfo& c = m.decompress(i, raw);
+  xyz.resize(size_t(3) * c.point_count);
+  format::decode_raw_position_offsets(raw.data(), c, m.manifest.attributes, m.shuffled(),
+                                      xyz.data(), m.points_path);
 }
 
 void StoreReader::for_each_chunk(const std::function<void(const ChunkView&)>& fn) const {
