@@ -121,6 +121,15 @@ struct StoreReader::Impl {
   }
 };
 
+// One buffer per thread for the raw bytes of a chunk being decoded, whichever way it is decoded:
+// a thread that decodes both positions and whole points holds one chunk's raw bytes, not two.
+namespace {
+std::vector<uint8_t>& thread_raw() {
+  thread_local std::vector<uint8_t> raw;
+  return raw;
+}
+}  // namespace
+
 StoreReader::StoreReader(const std::string& dir, const ReaderOptions& options)
     : impl_(std::make_unique<Impl>()) {
   Impl& m = *impl_;
@@ -236,7 +245,7 @@ std::shared_ptr<const DecodedChunk> StoreReader::chunk(uint64_t i) const {
   std::unique_ptr<DecodedChunk> decoded = m.pool->take(c.point_count);
   decoded->id = i;
   decoded->first_point = c.first_point;
-  thread_local std::vector<uint8_t> raw;
+  std::vector<uint8_t>& raw = thread_raw();
   m.decode(i, raw, decoded->points.data());  // (every persisted field of every point is written)
   std::shared_ptr<const DecodedChunk> result(
       decoded.release(),
@@ -265,13 +274,13 @@ std::shared_ptr<const DecodedChunk> StoreReader::chunk(uint64_t i) const {
 void StoreReader::decode_chunk(uint64_t i, std::vector<Point>& out) const {
   const ChunkInfo& c = impl_->info(i);
   out.resize(c.point_count);
-  thread_local std::vector<uint8_t> raw;
+  std::vector<uint8_t>& raw = thread_raw();
   impl_->decode(i, raw, out.data());
 }
 
 void StoreReader::decode_positions(uint64_t i, std::vector<PointPosition>& out) const {
   const Impl& m = *impl_;
-  thread_local std::vector<uint8_t> raw;
+  std::vector<uint8_t>& raw = thread_raw();
   const ChunkInfo& c = m.decompress(i, raw);
   out.resize(c.point_count);
   format::decode_raw_positions(raw.data(), c, m.manifest.attributes, m.shuffled(), out.data(),
@@ -280,7 +289,7 @@ void StoreReader::decode_positions(uint64_t i, std::vector<PointPosition>& out) 
 
 void StoreReader::decode_position_offsets(uint64_t i, std::vector<float>& xyz) const {
   const Impl& m = *impl_;
-  thread_local std::vector<uint8_t> raw;
+  std::vector<uint8_t>& raw = thread_raw();
   const ChunkInfo& c = m.decompress(i, raw);
   xyz.resize(size_t(3) * c.point_count);
   format::decode_raw_position_offsets(raw.data(), c, m.manifest.attributes, m.shuffled(),
@@ -317,7 +326,7 @@ VerifyReport StoreReader::verify(uint64_t first, uint64_t end) const {
   std::vector<std::string> errors(end - first);
   // Chunks are independent; results are gathered by chunk id, so the report is deterministic.
   tbb::parallel_for(size_t(first), size_t(end), [&](size_t i) {
-    thread_local std::vector<uint8_t> raw;
+    std::vector<uint8_t>& raw = thread_raw();
     const ChunkInfo& c = m.manifest.chunks[i];
     try {
       format::check_and_decompress(m.base + c.offset, c, m.manifest.store_id, n, m.points_path,
