@@ -35,10 +35,14 @@ struct Histogram {
   double scale = 0;
   std::vector<Bin> bins;
 
-  void reset(T lo, T hi) {
+  // The bin function's range, without bins (CountHistogram's is this one).
+  void set_range(T lo, T hi) {
     a = lo;
     b = hi;
     scale = hi > lo ? double(kBins) / double(hi - lo) : 0.0;
+  }
+  void reset(T lo, T hi) {
+    set_range(lo, hi);
     bins.assign(kBins, Bin{0, std::numeric_limits<T>::max(), std::numeric_limits<T>::lowest()});
   }
   uint32_t bin(T v) const {
@@ -65,9 +69,7 @@ struct CountHistogram {
   Histogram<double> map;  // its a, b and scale give the bin function; its bins stay empty
   std::vector<uint64_t> counts;
   void reset(double lo, double hi) {
-    map.a = lo;
-    map.b = hi;
-    map.scale = hi > lo ? double(kBins) / (hi - lo) : 0.0;
+    map.set_range(lo, hi);
     counts.assign(kBins, 0);
   }
   void add(double v) { ++counts[map.bin(v)]; }

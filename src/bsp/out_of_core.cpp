@@ -822,14 +822,7 @@ class Builder {
       in_.decode_position_offsets(c, xyz);
       if (copy_.writing()) copy_.write(c, info.first_point, xyz);
     }
-    // As the store decodes them: origin + double(offset).
-    const size_t n = info.point_count;
-    buf.resize(n);
-    for (int k = 0; k < 3; ++k) {
-      const double o = info.origin[k];
-      const float* f = xyz.data() + size_t(k) * n;
-      for (size_t j = 0; j < n; ++j) buf[j].p[k] = o + double(f[j]);
-    }
+    store::StoreReader::positions_from_offsets(info, xyz, buf);
   }
   template <class P = PointPosition, class Fn>
   void chunk_pass(Fn&& fn, bool count_items = true) {

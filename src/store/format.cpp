@@ -368,24 +368,6 @@ void gather_floats(const uint8_t* raw, size_t n, size_t plane, bool shuffle, uin
 
 }  // namespace
 
-void decode_raw_positions(const uint8_t* raw, const ChunkInfo& info, uint32_t attributes,
-                          bool shuffle, PointPosition* out, const std::string& path) {
-  const size_t n = info.point_count;
-  const size_t plane = size_t(float_arrays(attributes)) * n;
-  float vals[kDecodeBlock];
-  for (size_t j0 = 0; j0 < n; j0 += kDecodeBlock) {
-    const size_t m = std::min(n - j0, kDecodeBlock);
-    PointPosition* q = out + j0;
-    for (uint32_t k = 0; k < 3; ++k) {
-      gather_floats(raw, n, plane, shuffle, k, j0, m, vals);
-      for (size_t j = 0; j < m; ++j) q[j].p[k] = info.origin[k] + double(vals[j]);
-    }
-    for (size_t j = 0; j < m; ++j)
-      if (!(std::isfinite(q[j].p[0]) && std::isfinite(q[j].p[1]) && std::isfinite(q[j].p[2])))
-        fail_non_finite(path, info, j0 + j);
-  }
-}
-
 void decode_raw_position_offsets(const uint8_t* raw, const ChunkInfo& info, uint32_t attributes,
                                  bool shuffle, float* xyz, const std::string& path) {
   const size_t n = info.point_count;

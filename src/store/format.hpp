@@ -64,10 +64,6 @@ void encode_raw(const Point* points, uint32_t n, uint32_t attributes, bool shuff
 void decode_raw(const uint8_t* raw, const ChunkInfo& info, uint32_t attributes, bool shuffle,
                 Point* out, const std::string& path);
 
-// Decodes only the positions of the raw layout: the same doubles decode_raw gives.
-void decode_raw_positions(const uint8_t* raw, const ChunkInfo& info, uint32_t attributes,
-                          bool shuffle, PointPosition* out, const std::string& path);
-
 // The positions' float32 offsets from info.origin, x[n] then y[n] then z[n]: origin + double(
 // offset) is the position decode_raw gives (checked finite the same way).
 void decode_raw_position_offsets(const uint8_t* raw, const ChunkInfo& info, uint32_t attributes,

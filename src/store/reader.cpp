@@ -279,12 +279,20 @@ void StoreReader::decode_chunk(uint64_t i, std::vector<Point>& out) const {
 }
 
 void StoreReader::decode_positions(uint64_t i, std::vector<PointPosition>& out) const {
-  const Impl& m = *impl_;
-  std::vector<uint8_t>& raw = thread_raw();
-  const ChunkInfo& c = m.decompress(i, raw);
-  out.resize(c.point_count);
-  format::decode_raw_positions(raw.data(), c, m.manifest.attributes, m.shuffled(), out.data(),
-                               m.points_path);
+  thread_local std::vector<float> xyz;
+  decode_position_offsets(i, xyz);
+  positions_from_offsets(impl_->info(i), xyz, out);
+}
+
+void StoreReader::positions_from_offsets(const ChunkInfo& info, const std::vector<float>& xyz,
+                                         std::vector<PointPosition>& out) {
+  const size_t n = info.point_count;
+  out.resize(n);
+  for (int k = 0; k < 3; ++k) {
+    const double o = info.origin[k];
+    const float* f = xyz.data() + size_t(k) * n;
+    for (size_t j = 0; j < n; ++j) out[j].p[k] = o + double(f[j]);
+  }
 }
 
 void StoreReader::decode_position_offsets(uint64_t i, std::vector<float>& xyz) const {

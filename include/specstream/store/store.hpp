@@ -207,6 +207,10 @@ class StoreReader {
   // The positions as the chunk keeps them: float32 offsets from chunk_info(i).origin, x[n] then
   // y[n] then z[n] (resized to 3 n); origin + double(offset) is the decoded position.
   void decode_position_offsets(uint64_t i, std::vector<float>& xyz) const;
+  // The positions of a chunk's offsets (as decode_position_offsets gives them): origin +
+  // double(offset), into `out` (resized to the chunk's point count).
+  static void positions_from_offsets(const ChunkInfo& info, const std::vector<float>& xyz,
+                                     std::vector<PointPosition>& out);
   // Every chunk in order through one reused buffer (the cache is not touched).
   void for_each_chunk(const std::function<void(const ChunkView&)>& fn) const;
   // Checks and decodes every chunk; reports all damaged ones instead of stopping at the first.
