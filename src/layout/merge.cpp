@@ -54,10 +54,16 @@ struct PatchState {
   int nsup = 0;
 };
 
+// `exact`: phi is the pair's Phi; else a lower bound of it (Merger::evaluate's bound_only).
+// phi_b and phi_reg are the pair's boundary and regularity terms as they were when it was
+// evaluated (they depend on the neighbours too, which may change meanwhile without a new
+// version stamp of a or b): its exact Phi is made from them.
 struct Entry {
   double phi;
   uint32_t a, b;    // a < b
   uint32_t va, vb;  // version stamps at evaluation
+  bool exact;
+  double phi_b, phi_reg;
   bool operator>(const Entry& o) const {
     if (phi != o.phi) return phi > o.phi;
     if (a != o.a) return a > o.a;
@@ -68,6 +74,7 @@ struct Entry {
 struct Evaluation {
   bool ok = false;
   double phi = 0;
+  double phi_b = 0, phi_reg = 0;  // Phi's terms that depend on the neighbours
   double half = 0;
   Support support = kNoSupport;
   int nsup = 0;
@@ -236,12 +243,14 @@ class Merger {
                 pairs.end());
     // Only Phi and feasibility are kept here (a full Evaluation with its supports is ~6x the
     // size, which for millions of initial pairs is gigabytes).
-    std::vector<double> phis(pairs.size());
+    std::vector<double> phis(pairs.size()), phi_bs(pairs.size()), phi_regs(pairs.size());
     std::vector<uint8_t> feasible(pairs.size());
     tbb::parallel_for(tbb::blocked_range<size_t>(0, pairs.size(), 32), [&](const auto& r) {
       for (size_t i = r.begin(); i != r.end(); ++i) {
-        const Evaluation ev = evaluate(pairs[i].first, pairs[i].second);
+        const Evaluation ev = evaluate(pairs[i].first, pairs[i].second, nullptr, true);
         phis[i] = ev.phi;
+        phi_bs[i] = ev.phi_b;
+        phi_regs[i] = ev.phi_reg;
         feasible[i] = ev.ok;
       }
     });
@@ -250,13 +259,15 @@ class Merger {
     for (size_t i = 0; i < pairs.size(); ++i) {
       if (feasible[i]) {
         heap.push_back({phis[i], pairs[i].first, pairs[i].second, st_[pairs[i].first].version,
-                        st_[pairs[i].second].version});
+                        st_[pairs[i].second].version, false, phi_bs[i], phi_regs[i]});
       } else {
         ++stats.rejected;
         mark_dead(pairs[i].first, pairs[i].second);
       }
     }
     std::vector<double>().swap(phis);
+    std::vector<double>().swap(phi_bs);
+    std::vector<double>().swap(phi_regs);
     std::vector<uint8_t>().swap(feasible);
     std::vector<std::pair<uint32_t, uint32_t>>().swap(pairs);
     std::priority_queue<Entry, std::vector<Entry>, std::greater<Entry>> queue(
@@ -272,11 +283,30 @@ class Merger {
       const PatchState& A = st_[e.a];
       const PatchState& B = st_[e.b];
       if (!A.alive || !B.alive || A.version != e.va || B.version != e.vb) continue;
-      const Evaluation ev = evaluate(e.a, e.b);  // unchanged patches: same feasibility
+      // Pairs enter the queue with a lower bound of Phi and are evaluated exactly only when
+      // the bound comes first: most pairs around a merged patch go stale (a later merge takes
+      // one of them) before their turn, and they are never evaluated exactly. An exact Phi
+      // that still comes first is the lowest of every pair's (each entry is at most its pair's
+      // Phi), so the merges are those of evaluating every pair exactly, in the same order.
+      const Evaluation ev = union_cone(e.a, e.b, false);  // unchanged patches: same cone
       if (!ev.ok) {
         ++stats.rejected;
         mark_dead(e.a, e.b);
         continue;
+      }
+      if (!e.exact) {
+        const Entry x{phi_of(A, B, ev.half, e.phi_b, e.phi_reg),
+                      e.a,
+                      e.b,
+                      e.va,
+                      e.vb,
+                      true,
+                      e.phi_b,
+                      e.phi_reg};
+        if (!queue.empty() && x > queue.top()) {
+          queue.push(x);
+          continue;
+        }
       }
       apply_merge(e.a, e.b, ev);
       ++stats.merges;
@@ -296,7 +326,7 @@ class Merger {
       around.assign(nbs.size(), Evaluation{});
       const double spring_a = spring_energy(e.a);
       auto eval_range = [&](size_t lo2, size_t hi2) {
-        for (size_t i = lo2; i < hi2; ++i) around[i] = evaluate(e.a, nbs[i], &spring_a);
+        for (size_t i = lo2; i < hi2; ++i) around[i] = evaluate(e.a, nbs[i], &spring_a, true);
       };
       if (nbs.size() > 4 && st_[e.a].count > 1000) {
         tbb::parallel_for(tbb::blocked_range<size_t>(0, nbs.size(), 2),
@@ -311,7 +341,8 @@ class Merger {
           continue;
         }
         const uint32_t x = std::min(e.a, nbs[i]), y = std::max(e.a, nbs[i]);
-        queue.push({around[i].phi, x, y, st_[x].version, st_[y].version});
+        queue.push({around[i].phi, x, y, st_[x].version, st_[y].version, false, around[i].phi_b,
+                    around[i].phi_reg});
       }
     }
   }
@@ -369,8 +400,19 @@ class Merger {
     return violator;
   }
 
-  // `spring_i`, when given, is spring_energy(i) (the same for every pair of i's).
-  Evaluation evaluate(uint32_t i, uint32_t j, const double* spring_i = nullptr) const {
+  // Phi from its terms (always multiplied in this order, so an exact Phi made later from the
+  // stored terms is the same double).
+  double phi_of(const PatchState& P, const PatchState& Q, double half, double phi_b,
+                double phi_reg) const {
+    const double phi_size = double(P.count) * double(Q.count);
+    const double phi_nc = std::max(0.0, 2 * half - 2 * std::max(P.half, Q.half)) + p_.nc_epsilon;
+    return phi_size * phi_nc * phi_b * phi_reg;
+  }
+
+  // The pair's size and extent conditions and its union cone; ok when they all hold. With
+  // `bound_only` the cone is the ball of the two support sets alone, which is never wider
+  // than the union's: ok then means "not known infeasible", and half is a lower bound.
+  Evaluation union_cone(uint32_t i, uint32_t j, bool bound_only) const {
     Evaluation ev;
     const PatchState& P = st_[i];
     const PatchState& Q = st_[j];
@@ -379,7 +421,6 @@ class Merger {
     Box3 box = P.box;
     box.add(Q.box);
     if (p_.max_patch_extent > 0 && box.diagonal() > p_.max_patch_extent) return ev;
-
     // Union cone, exactly: the smallest ball of the normals of both patches. Start from the
     // ball of the two support sets (<= 8 points) and add the worst outside normal until the
     // ball of the growing subset holds every normal; that ball is then the union's (a subset's
@@ -401,6 +442,7 @@ class Merger {
         if (2 * half_from_support(ball.centre, sub, ball.support_size) > p_.max_aperture)
           return ev;
       }
+      if (bound_only) break;
       const Eigen::Vector3d* violator = worst_outside(i, j, ball);
       if (!violator) break;
       s.buf.push_back(*violator);
@@ -420,12 +462,23 @@ class Merger {
     for (int q = 0; q < ev.nsup; ++q) ev.support[q] = s.buf[ball.support[q]];
     ev.half = half_from_support(ball.centre, ev.support, ev.nsup);
     if (2 * ev.half > p_.max_aperture) return ev;
+    // The subset's ball is computed, not exact: a margin far above its rounding keeps the
+    // bound below the exact cone's.
+    if (bound_only) ev.half = std::max(0.0, ev.half - 1e-9);
+    ev.ok = true;
+    return ev;
+  }
 
-    const double phi_size = double(P.count) * double(Q.count);
-    const double phi_nc = std::max(0.0, 2 * ev.half - 2 * std::max(P.half, Q.half)) + p_.nc_epsilon;
+  // The pair's Evaluation: its union cone (a lower bound with `bound_only`) and Phi (a lower
+  // bound then). `spring_i`, when given, is spring_energy(i) (the same for every pair of i's).
+  Evaluation evaluate(uint32_t i, uint32_t j, const double* spring_i, bool bound_only) const {
+    Evaluation ev = union_cone(i, j, bound_only);
+    if (!ev.ok) return ev;
+    const PatchState& P = st_[i];
+    const PatchState& Q = st_[j];
+    const uint64_t n = uint64_t(P.count) + Q.count;
     const double interior = becoming_interior(i, j) + becoming_interior(j, i);
-    const double phi_b =
-        double(leaves_[i].size() + leaves_[j].size()) / std::max(interior, 0.5);
+    ev.phi_b = double(leaves_[i].size() + leaves_[j].size()) / std::max(interior, 0.5);
     const Eigen::Vector3d cu = (P.sum + Q.sum) / double(n);
     double e_union = 0;
     {
@@ -447,9 +500,8 @@ class Merger {
       }
     }
     const double e_sep = (spring_i ? *spring_i : spring_energy(i)) + spring_energy(j);
-    const double phi_reg = e_union / std::max(e_sep, 1e-300);
-    ev.phi = phi_size * phi_nc * phi_b * phi_reg;
-    ev.ok = true;
+    ev.phi_reg = e_union / std::max(e_sep, 1e-300);
+    ev.phi = phi_of(P, Q, ev.half, ev.phi_b, ev.phi_reg);
     return ev;
   }
 
