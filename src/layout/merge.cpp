@@ -5,7 +5,8 @@
 // the version stamps of both patches at evaluation time; an entry whose stamps are outdated is
 // skipped when popped. Only pairs whose union satisfies every condition are pushed: the cone
 // and the caps are monotone under union, so a pair that fails once can never pass later and
-// is dropped for good.
+// is dropped for good. A pair is pushed with a lower bound of Phi (its union cone from the two
+// support sets alone) and gets its exact union cone only when that bound comes first.
 //
 // Merging runs in two phases so that it parallelises without depending on the thread count:
 //  1. Inside every merge block (a BSP subtree of a fixed number of points, given by the
