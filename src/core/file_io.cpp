@@ -7,12 +7,16 @@
 #include <algorithm>
 #include <array>
 #include <atomic>
+#include <condition_variable>
 #include <cstdio>
 #include <cstdlib>
 #include <cstring>
+#include <exception>
 #include <filesystem>
 #include <map>
 #include <mutex>
+#include <thread>
+#include <utility>
 
 #define XXH_STATIC_LINKING_ONLY  // XXH64_state_t's definition, to keep it inside StreamingHash
 #include <xxhash.h>
@@ -713,7 +717,11 @@ class FileSource final : public ByteSource {
     struct stat st{};
     if (::fstat(fd_, &st) == 0 && S_ISREG(st.st_mode)) size_ = static_cast<uint64_t>(st.st_size);
   }
-  ~FileSource() override { ::close(fd_); }
+  ~FileSource() override {
+    if (fd_ >= 0) ::close(fd_);
+  }
+  // Gives up the descriptor (the caller closes it); the source is not read from again.
+  int release_fd() { return std::exchange(fd_, -1); }
   size_t read(void* dst, size_t n) override {
     size_t got = 0;
     char* out = static_cast<char*>(dst);
@@ -731,6 +739,178 @@ class FileSource final : public ByteSource {
   std::string path_;
   int fd_;
   std::optional<uint64_t> size_;
+};
+
+// A large regular file, read with O_DIRECT by a background thread one block ahead of the
+// parser. Through the page cache, a cold 6.7 GB scan cost the parsing thread 10 s of system
+// time (against 3 s when cached) and filled the page cache with bytes read once, evicting the
+// job's own files; read straight from the device in 4 MiB blocks it is neither. Where the
+// file system refuses O_DIRECT reads, and for an unaligned tail, the reads go through the
+// page cache instead (the same bytes either way).
+class DirectFileSource final : public ByteSource {
+ public:
+  static constexpr size_t kBlock = size_t(4) << 20;
+  static constexpr size_t kAlign = 4096;
+
+  // Null when the file cannot be opened for direct reads (then FileSource reads it).
+  // `plain` gives up its descriptor to the new source (for the reads through the page cache).
+  static std::unique_ptr<ByteSource> open(const std::string& path, FileSource& plain) {
+    int fd;
+    do {
+      fd = ::open(path.c_str(), O_RDONLY | O_CLOEXEC | O_DIRECT);
+    } while (fd < 0 && errno == EINTR);
+    if (fd < 0) return nullptr;
+    const uint64_t size = *plain.size();
+    return std::unique_ptr<ByteSource>(new DirectFileSource(path, fd, plain.release_fd(), size));
+  }
+
+  ~DirectFileSource() override {
+    {
+      std::lock_guard lock(mutex_);
+      stop_ = true;
+    }
+    changed_.notify_all();
+    if (reader_.joinable()) reader_.join();
+    ::close(direct_fd_);
+    ::close(buffered_fd_);
+  }
+
+  size_t read(void* dst, size_t n) override {
+    size_t got = 0;
+    char* out = static_cast<char*>(dst);
+    while (got < n) {
+      if (pos_ == held_bytes_ && !next_block()) break;
+      const size_t k = std::min(n - got, held_bytes_ - pos_);
+      std::memcpy(out + got, blocks_[held_].data + pos_, k);
+      pos_ += k;
+      got += k;
+    }
+    return got;
+  }
+  const std::string& name() const override { return path_; }
+  std::optional<uint64_t> size() const override { return size_; }
+
+ private:
+  struct Block {
+    char* data = nullptr;
+    size_t bytes = 0;
+    bool full = false;  // filled by the reader, not yet handed back by the parser
+    bool last = false;  // nothing follows (end of file, or the reader's error)
+  };
+  struct AlignedFree {
+    void operator()(char* p) const { std::free(p); }
+  };
+
+  DirectFileSource(const std::string& path, int direct_fd, int buffered_fd, uint64_t size)
+      : path_(path), direct_fd_(direct_fd), buffered_fd_(buffered_fd), size_(size) {
+    memory_.reset(static_cast<char*>(std::aligned_alloc(kAlign, 2 * kBlock)));
+    if (!memory_) throw std::bad_alloc();
+    blocks_[0].data = memory_.get();
+    blocks_[1].data = memory_.get() + kBlock;
+    reader_ = std::thread([this] { read_ahead(); });
+  }
+
+  // Hands the block being read back to the reader and waits for the next one; false at the
+  // end of the file. The reader's error surfaces after the bytes it read before it.
+  bool next_block() {
+    std::unique_lock lock(mutex_);
+    if (held_ >= 0) {
+      Block& done = blocks_[held_];
+      ended_ = done.last;
+      done.full = false;
+      held_ = -1;
+      held_bytes_ = pos_ = 0;
+      changed_.notify_all();
+    }
+    while (!ended_) {
+      Block& b = blocks_[next_];
+      changed_.wait(lock, [&] { return b.full; });
+      held_ = next_;
+      next_ ^= 1;
+      held_bytes_ = b.bytes;
+      pos_ = 0;
+      if (held_bytes_ > 0) return true;
+      // Only the last block can be empty (the end fell on a block boundary, or an error).
+      b.full = false;
+      held_ = -1;
+      ended_ = true;
+      changed_.notify_all();
+    }
+    if (error_) std::rethrow_exception(std::exchange(error_, nullptr));
+    return false;
+  }
+
+  void read_ahead() {
+    uint64_t offset = 0;
+    bool direct = true;
+    for (int k = 0;; k ^= 1) {
+      Block& b = blocks_[k];
+      {
+        std::unique_lock lock(mutex_);
+        changed_.wait(lock, [&] { return stop_ || !b.full; });
+        if (stop_) return;
+      }
+      size_t filled = 0;
+      bool end = false;
+      std::exception_ptr error;
+      try {
+        while (filled < kBlock) {
+          size_t len = kBlock - filled;
+          if (!transfer_size(Op::Read, len, "read", path_)) continue;
+          ssize_t r;
+          if (direct) {
+            len = std::max(kAlign, len / kAlign * kAlign);
+            r = ::pread(direct_fd_, b.data + filled, len, off_t(offset));
+            if (r < 0 && errno == EINVAL) {
+              direct = false;  // the file system takes no direct reads here
+              continue;
+            }
+          } else {
+            r = ::pread(buffered_fd_, b.data + filled, len, off_t(offset));
+          }
+          if (r < 0) {
+            if (errno == EINTR) continue;
+            throw IoError("read", path_, errno);
+          }
+          if (r == 0) {
+            end = true;
+            break;
+          }
+          filled += size_t(r);
+          offset += uint64_t(r);
+          if (size_t(r) % kAlign != 0) direct = false;  // unaligned from here on
+        }
+      } catch (...) {
+        error = std::current_exception();
+        end = true;
+      }
+      {
+        std::lock_guard lock(mutex_);
+        b.bytes = filled;
+        b.last = end;
+        b.full = true;
+        if (error) error_ = error;
+      }
+      changed_.notify_all();
+      if (end) return;
+    }
+  }
+
+  std::string path_;
+  int direct_fd_, buffered_fd_;
+  std::optional<uint64_t> size_;
+  std::unique_ptr<char, AlignedFree> memory_;
+  std::array<Block, 2> blocks_;
+  std::mutex mutex_;
+  std::condition_variable changed_;
+  bool stop_ = false;
+  std::exception_ptr error_;
+  // The parser's side (its thread only, apart from the handshake in next_block).
+  int held_ = -1;  // the block being read from
+  int next_ = 0;   // the block that comes next
+  size_t held_bytes_ = 0, pos_ = 0;
+  bool ended_ = false;
+  std::thread reader_;
 };
 
 class MemorySource final : public ByteSource {
@@ -1284,7 +1464,10 @@ void StateIn::fail(const std::string& msg) const {
 }
 
 std::unique_ptr<ByteSource> open_file_source(const std::string& path) {
-  return std::make_unique<FileSource>(path);
+  auto plain = std::make_unique<FileSource>(path);
+  if (plain->size() && *plain->size() >= kDirectReadMinBytes)
+    if (auto direct = DirectFileSource::open(path, *plain)) return direct;
+  return plain;
 }
 
 std::unique_ptr<ByteSource> memory_source(const void* data, size_t n, std::string name) {

@@ -1,6 +1,7 @@
 #include <gtest/gtest.h>
 #include <unistd.h>
 
+#include <algorithm>
 #include <cstring>
 #include <filesystem>
 #include <fstream>
@@ -82,6 +83,78 @@ TEST(FileSource, DirectoryIsAClearError) {
   } catch (const Error& e) {
     EXPECT_NE(std::string(e.what()).find("is a directory"), std::string::npos);
   }
+}
+
+// A large file is read straight from the device by a background thread: the bytes must be
+// the file's, whatever the sizes of the reads asked for, with a tail that is not a multiple of
+// the device's block, with short transfers, and a read error must surface as the same clear
+// error as through the page cache.
+namespace {
+std::string write_pattern_file(const fs::path& path, uint64_t size) {
+  std::vector<char> bytes(size);
+  uint64_t x = 0x9E3779B97F4A7C15ull;
+  for (uint64_t i = 0; i < size; ++i) {
+    x ^= x << 13, x ^= x >> 7, x ^= x << 17;
+    bytes[i] = char(x);
+  }
+  std::ofstream(path, std::ios::binary).write(bytes.data(), std::streamsize(size));
+  return std::string(bytes.begin(), bytes.end());
+}
+std::string read_all(fileio::ByteSource& src, std::vector<size_t> sizes) {
+  std::string out;
+  std::vector<char> buf(*std::max_element(sizes.begin(), sizes.end()));
+  for (size_t k = 0;; ++k) {
+    const size_t want = sizes[k % sizes.size()];
+    const size_t got = src.read(buf.data(), want);
+    out.append(buf.data(), got);
+    if (got < want) break;
+  }
+  return out;
+}
+}  // namespace
+
+TEST(FileSource, LargeFileReadsGiveTheFileBytes) {
+  const fs::path dir = fs::temp_directory_path() / ("ss_direct_" + std::to_string(getpid()));
+  fs::create_directories(dir);
+  const uint64_t size = fileio::kDirectReadMinBytes + 3 * (4 << 20) + 12345;  // unaligned tail
+  const std::string want = write_pattern_file(dir / "big.bin", size);
+  const std::string path = (dir / "big.bin").string();
+  {
+    auto src = fileio::open_file_source(path);
+    ASSERT_EQ(src->size().value_or(0), size);
+    EXPECT_TRUE(read_all(*src, {1 << 20}) == want);
+  }
+  {
+    auto src = fileio::open_file_source(path);
+    EXPECT_TRUE(read_all(*src, {777, 5 << 20, 4096, 1}) == want);
+    char c;
+    EXPECT_EQ(src->read(&c, 1), 0u);  // still at the end
+  }
+  // Every read transfers half of what it asks for: the bytes are still the file's.
+  fileio::arm_fault(fileio::Op::Read, 1, fileio::kShortTransfer, true);
+  {
+    auto src = fileio::open_file_source(path);
+    const std::string got = read_all(*src, {3 << 20});
+    fileio::disarm_faults();
+    EXPECT_TRUE(got == want);
+  }
+  fileio::disarm_faults();
+  // The third read fails: the error names the operation and the file, after the bytes the
+  // reads before it gave.
+  fileio::arm_fault(fileio::Op::Read, 3, EIO);
+  try {
+    auto src = fileio::open_file_source(path);
+    std::string got;
+    std::vector<char> buf(1 << 20);
+    for (size_t n; (n = src->read(buf.data(), buf.size())) > 0;) got.append(buf.data(), n);
+    FAIL() << "the read error was lost (" << got.size() << " bytes read)";
+  } catch (const IoError& e) {
+    EXPECT_EQ(e.error_number(), EIO);
+    EXPECT_NE(std::string(e.what()).find("read"), std::string::npos);
+    EXPECT_NE(std::string(e.what()).find(path), std::string::npos);
+  }
+  fileio::disarm_faults();
+  fs::remove_all(dir);
 }
 
 // limit_heap_fragmentation() keeps blocks above its threshold out of the heap's arenas even

@@ -280,6 +280,10 @@ class ByteSource {
   virtual std::optional<uint64_t> size() const = 0;
 };
 
+// Regular files of at least kDirectReadMinBytes are read straight from the device (O_DIRECT,
+// a background thread one 4 MiB block ahead), smaller ones and other files through the page
+// cache; the bytes are the same.
+inline constexpr uint64_t kDirectReadMinBytes = uint64_t(32) << 20;
 std::unique_ptr<ByteSource> open_file_source(const std::string& path);
 std::unique_ptr<ByteSource> memory_source(const void* data, size_t n, std::string name);
 
