@@ -5,8 +5,9 @@
 // the version stamps of both patches at evaluation time; an entry whose stamps are outdated is
 // skipped when popped. Only pairs whose union satisfies every condition are pushed: the cone
 // and the caps are monotone under union, so a pair that fails once can never pass later and
-// is dropped for good. A pair is pushed with a lower bound of Phi (its union cone from the two
-// support sets alone) and gets its exact union cone only when that bound comes first.
+// is dropped for good. A pair is pushed with a lower bound of Phi (a lower bound of its union
+// cone from the patches' cones and support normals) and gets its exact union cone only when
+// that bound comes first.
 //
 // Merging runs in two phases so that it parallelises without depending on the thread count:
 //  1. Inside every merge block (a BSP subtree of a fixed number of points, given by the
@@ -411,8 +412,8 @@ class Merger {
   }
 
   // The pair's size and extent conditions and its union cone; ok when they all hold. With
-  // `bound_only` the cone is the ball of the two support sets alone, which is never wider
-  // than the union's: ok then means "not known infeasible", and half is a lower bound.
+  // `bound_only` half is a lower bound of the union cone's, and ok means "not known
+  // infeasible".
   Evaluation union_cone(uint32_t i, uint32_t j, bool bound_only) const {
     Evaluation ev;
     const PatchState& P = st_[i];
@@ -422,6 +423,22 @@ class Merger {
     Box3 box = P.box;
     box.add(Q.box);
     if (p_.max_patch_extent > 0 && box.diagonal() > p_.max_patch_extent) return ev;
+    if (bound_only) {
+      // The union's cone holds both patches' cones and every pair of their normals, so its
+      // half-angle is at least each patch's and half the widest angle between a support
+      // normal of one and one of the other (a few dot products instead of a ball).
+      double min_dot = 1.0;
+      for (int a = 0; a < P.nsup; ++a)
+        for (int b = 0; b < Q.nsup; ++b)
+          min_dot = std::min(min_dot, P.support[a].dot(Q.support[b]));
+      const double half =
+          std::max({P.half, Q.half, 0.5 * std::acos(std::clamp(min_dot, -1.0, 1.0))});
+      // A margin far above the rounding of the halves keeps the bound below the exact cone's.
+      ev.half = std::max(0.0, half - 1e-9);
+      if (2 * ev.half > p_.max_aperture) return ev;
+      ev.ok = true;
+      return ev;
+    }
     // Union cone, exactly: the smallest ball of the normals of both patches. Start from the
     // ball of the two support sets (<= 8 points) and add the worst outside normal until the
     // ball of the growing subset holds every normal; that ball is then the union's (a subset's
@@ -443,7 +460,6 @@ class Merger {
         if (2 * half_from_support(ball.centre, sub, ball.support_size) > p_.max_aperture)
           return ev;
       }
-      if (bound_only) break;
       const Eigen::Vector3d* violator = worst_outside(i, j, ball);
       if (!violator) break;
       s.buf.push_back(*violator);
@@ -463,9 +479,6 @@ class Merger {
     for (int q = 0; q < ev.nsup; ++q) ev.support[q] = s.buf[ball.support[q]];
     ev.half = half_from_support(ball.centre, ev.support, ev.nsup);
     if (2 * ev.half > p_.max_aperture) return ev;
-    // The subset's ball is computed, not exact: a margin far above its rounding keeps the
-    // bound below the exact cone's.
-    if (bound_only) ev.half = std::max(0.0, ev.half - 1e-9);
     ev.ok = true;
     return ev;
   }
