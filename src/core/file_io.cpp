@@ -742,7 +742,7 @@ class FileSource final : public ByteSource {
 };
 
 // A large regular file, read with O_DIRECT by a background thread one block ahead of the
-// parser. Through the page cache, a cold 6.7 GB scan cost the parsing thread 10 s of system
+// parser. Through the page cache, a cold 7.2 GB scan cost the parsing thread 10-12 s of system
 // time (against 3 s when cached) and filled the page cache with bytes read once, evicting the
 // job's own files; read straight from the device in 4 MiB blocks it is neither. Where the
 // file system refuses O_DIRECT reads, and for an unaligned tail, the reads go through the
