@@ -243,8 +243,9 @@ class Merger {
     pairs.erase(std::remove_if(pairs.begin(), pairs.end(),
                                [&](const auto& pr) { return is_dead(pr.first, pr.second); }),
                 pairs.end());
-    // Only Phi and feasibility are kept here (a full Evaluation with its supports is ~6x the
-    // size, which for millions of initial pairs is gigabytes).
+    // Only Phi's bound, its two neighbour terms and feasibility are kept here (a full
+    // Evaluation with its supports is several times the size, which for millions of initial
+    // pairs is gigabytes).
     std::vector<double> phis(pairs.size()), phi_bs(pairs.size()), phi_regs(pairs.size());
     std::vector<uint8_t> feasible(pairs.size());
     tbb::parallel_for(tbb::blocked_range<size_t>(0, pairs.size(), 32), [&](const auto& r) {

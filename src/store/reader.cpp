@@ -214,7 +214,7 @@ uint32_t StoreReader::chunk_points() const {
   return impl_->manifest.chunk_points;
 }
 bool StoreReader::shuffled() const {
-  return (impl_->manifest.flags & format::kFlagShuffle) != 0;
+  return impl_->shuffled();
 }
 uint64_t StoreReader::chunk_count() const {
   return impl_->manifest.chunks.size();
