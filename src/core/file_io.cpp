@@ -1232,6 +1232,152 @@ std::string hex64(uint64_t v) {
 }
 }  // namespace
 
+// ---- direct appends -------------------------------------------------------------------------
+// An AtomicFile's whole 4 KiB blocks, written with O_DIRECT by a background thread while the
+// caller fills the other of two buffers. Through the page cache, writing a 7.2 GB output cost
+// the writing thread 7 s of system time on the benchmark machine (every page of the cache
+// is memory the kernel takes and fills first), written straight to the device 0.6 s; and the
+// thread does not wait for the device either way.
+class DirectAppender {
+ public:
+  static constexpr size_t kAlign = 4096;
+
+  // Null when `path` cannot be opened for direct writes (then the page cache takes them).
+  static std::unique_ptr<DirectAppender> open(const std::string& path, int buffered_fd,
+                                              size_t buffer_bytes) {
+    int fd;
+    do {
+      fd = ::open(path.c_str(), O_WRONLY | O_CLOEXEC | O_DIRECT);
+    } while (fd < 0 && errno == EINTR);
+    if (fd < 0) return nullptr;
+    const size_t cap = std::max<size_t>(64u << 10, (buffer_bytes + kAlign - 1) / kAlign * kAlign);
+    return std::unique_ptr<DirectAppender>(new DirectAppender(path, fd, buffered_fd, cap));
+  }
+
+  ~DirectAppender() {
+    {
+      std::lock_guard lock(mutex_);
+      stop_ = true;
+    }
+    changed_.notify_all();
+    if (thread_.joinable()) thread_.join();  // after the write in flight, if any
+    ::close(direct_fd_);
+  }
+
+  char* buffer() const { return buffers_[current_]; }  // the one the caller fills
+  size_t capacity() const { return capacity_; }
+
+  // Hands [buffer(), buffer() + n) (n a multiple of kAlign) to the thread, to be written at
+  // `offset` (a multiple of kAlign); returns the buffer to fill next, once the write before is
+  // done. A failed write's error is thrown here and by every later call.
+  char* submit(size_t n, uint64_t offset) {
+    std::unique_lock lock(mutex_);
+    changed_.wait(lock, [&] { return !pending_; });
+    if (error_) std::rethrow_exception(error_);
+    job_ = buffers_[current_];
+    job_bytes_ = n;
+    job_offset_ = offset;
+    pending_ = true;
+    current_ ^= 1;
+    lock.unlock();
+    changed_.notify_all();
+    return buffers_[current_];
+  }
+
+  // Waits until every byte handed over is written.
+  void wait() {
+    std::unique_lock lock(mutex_);
+    changed_.wait(lock, [&] { return !pending_; });
+    if (error_) std::rethrow_exception(error_);
+  }
+
+ private:
+  struct AlignedFree {
+    void operator()(char* p) const { std::free(p); }
+  };
+
+  DirectAppender(const std::string& path, int direct_fd, int buffered_fd, size_t capacity)
+      : path_(path), direct_fd_(direct_fd), buffered_fd_(buffered_fd), capacity_(capacity) {
+    memory_.reset(static_cast<char*>(std::aligned_alloc(kAlign, 2 * capacity)));
+    if (!memory_) {
+      ::close(direct_fd_);
+      throw std::bad_alloc();
+    }
+    buffers_[0] = memory_.get();
+    buffers_[1] = memory_.get() + capacity;
+    thread_ = std::thread([this] { run(); });
+  }
+
+  void run() {
+    for (;;) {
+      std::unique_lock lock(mutex_);
+      changed_.wait(lock, [&] { return stop_ || pending_; });
+      if (!pending_) return;
+      lock.unlock();
+      std::exception_ptr error;
+      try {
+        write_block(job_, job_bytes_, job_offset_);
+      } catch (...) {
+        error = std::current_exception();
+      }
+      lock.lock();
+      if (error && !error_) error_ = error;
+      pending_ = false;
+      lock.unlock();
+      changed_.notify_all();
+    }
+  }
+
+  // pwrite_all's loop, through the direct descriptor while the transfer stays aligned (an
+  // injected short transfer may leave it unaligned: the rest of the block then goes through
+  // the page cache, as does everything once the file system refuses a direct write).
+  void write_block(const char* p, size_t n, uint64_t offset) {
+    std::optional<PowerOp> pl;
+    if (power_armed()) [[unlikely]]
+      pl.emplace().begin_write(buffered_fd_, n, offset, path_);
+    while (n > 0) {
+      size_t len = n;
+      if (!transfer_size(Op::Write, len, "write", path_)) continue;
+      const bool aligned = offset % kAlign == 0 && reinterpret_cast<uintptr_t>(p) % kAlign == 0;
+      ssize_t w;
+      if (direct_ && aligned && len >= kAlign) {
+        w = ::pwrite(direct_fd_, p, len / kAlign * kAlign, static_cast<off_t>(offset));
+        if (w < 0 && errno == EINVAL) {
+          direct_ = false;  // the file system takes no direct writes here
+          continue;
+        }
+      } else {
+        w = ::pwrite(buffered_fd_, p, len, static_cast<off_t>(offset));
+      }
+      if (w < 0) {
+        if (errno == EINTR) continue;
+        throw IoError("write", path_, errno);
+      }
+      if (w == 0) throw IoError("write", path_, ENOSPC);
+      p += w;
+      n -= static_cast<size_t>(w);
+      offset += static_cast<uint64_t>(w);
+    }
+    if (pl) pl->done_write();
+  }
+
+  std::string path_;
+  int direct_fd_, buffered_fd_;  // the second is the AtomicFile's
+  size_t capacity_;
+  std::unique_ptr<char, AlignedFree> memory_;
+  std::array<char*, 2> buffers_{};
+  int current_ = 0;  // the caller's side
+  std::mutex mutex_;
+  std::condition_variable changed_;
+  bool pending_ = false, stop_ = false;
+  const char* job_ = nullptr;
+  size_t job_bytes_ = 0;
+  uint64_t job_offset_ = 0;
+  std::exception_ptr error_;
+  bool direct_ = true;  // the thread's
+  std::thread thread_;
+};
+
 // ---- atomic file ---------------------------------------------------------------------------
 AtomicFile::AtomicFile(std::string final_path, size_t buffer_bytes, std::string temp_path)
     : final_path_(std::move(final_path)), temp_path_(std::move(temp_path)), buffer_(buffer_bytes) {
@@ -1249,6 +1395,7 @@ AtomicFile::AtomicFile(std::string final_path, size_t buffer_bytes, std::string 
 }
 
 AtomicFile::~AtomicFile() {
+  direct_.reset();  // before its descriptor closes: it may still be writing
   if (fd_ >= 0) ::close(fd_);
   if (!committed_ && !abandoned_) {
     std::optional<PowerOp> pl;
@@ -1357,20 +1504,70 @@ void AtomicFile::abandon() {
   if (committed_) return;
   abandoned_ = true;
   buffered_ = 0;
+  direct_.reset();
   if (fd_ >= 0) ::close(fd_);
   fd_ = -1;
 }
 
 void AtomicFile::flush() {
+  if (direct_) return drain_direct(true);
   if (buffered_ == 0) return;
   write_all(fd_, buffer_.data(), buffered_, temp_path_);
   start_writeback(fd_, size_ - buffered_, buffered_);
   buffered_ = 0;
 }
 
+void AtomicFile::allow_direct_io() {
+  allow_direct_ = true;
+  if (size_ >= kDirectWriteMinBytes && fd_ >= 0 && !committed_ && !abandoned_) start_direct();
+}
+
+void AtomicFile::start_direct() {
+  allow_direct_ = false;  // one attempt
+  flush();                // the file holds [0, size_)
+  direct_ = DirectAppender::open(temp_path_, fd_, buffer_.size());
+  if (!direct_) return;
+  // The buffer starts at a block boundary: the partial block before size_ is read back into it.
+  base_ = size_ / DirectAppender::kAlign * DirectAppender::kAlign;
+  direct_buffer_ = direct_->buffer();
+  buffered_ = static_cast<size_t>(size_ - base_);
+  if (buffered_ > 0) pread_all(fd_, direct_buffer_, buffered_, base_, temp_path_);
+}
+
+void AtomicFile::append_direct(const char* p, size_t n) {
+  const size_t cap = direct_->capacity();
+  while (n > 0) {
+    const size_t k = std::min(n, cap - buffered_);
+    std::memcpy(direct_buffer_ + buffered_, p, k);
+    buffered_ += k;
+    p += k;
+    n -= k;
+    if (buffered_ == cap) drain_direct(false);
+  }
+}
+
+void AtomicFile::drain_direct(bool all) {
+  const size_t whole = buffered_ / DirectAppender::kAlign * DirectAppender::kAlign;
+  if (whole > 0) {
+    char* next = direct_->submit(whole, base_);
+    const size_t rest = buffered_ - whole;
+    if (rest > 0) std::memcpy(next, direct_buffer_ + whole, rest);
+    direct_buffer_ = next;
+    base_ += whole;
+    buffered_ = rest;
+  }
+  if (!all) return;
+  direct_->wait();
+  // The tail stays in the buffer: the direct write of its block rewrites it, whole.
+  if (buffered_ > 0) pwrite_all(fd_, direct_buffer_, buffered_, base_, temp_path_);
+}
+
 void AtomicFile::write(const void* data, size_t n) {
   const char* p = static_cast<const char*>(data);
-  if (n >= buffer_.size()) {
+  if (allow_direct_ && size_ + n >= kDirectWriteMinBytes) start_direct();
+  if (direct_) {
+    append_direct(p, n);
+  } else if (n >= buffer_.size()) {
     flush();
     write_all(fd_, p, n, temp_path_);
     start_writeback(fd_, size_, n);
@@ -1386,6 +1583,17 @@ void AtomicFile::write(const void* data, size_t n) {
 void AtomicFile::pwrite(const void* data, size_t n, uint64_t offset) {
   flush();
   pwrite_all(fd_, data, n, offset, temp_path_);
+  if (direct_) {
+    if (offset + n > size_) {
+      direct_.reset();  // the file holds every byte: appends go through the page cache again
+      buffered_ = 0;
+    } else if (offset + n > base_) {
+      // The pending block holds these bytes too (the header of a small file, say).
+      const uint64_t from = std::max(offset, base_);
+      std::memcpy(direct_buffer_ + (from - base_), static_cast<const char*>(data) + (from - offset),
+                  static_cast<size_t>(offset + n - from));
+    }
+  }
   // Bytes written exactly at the end extend the hashed prefix; anything else rewrites bytes
   // already hashed (or leaves a hole), which the streaming hash cannot follow.
   if (offset == size_ && hash_valid_)
@@ -1401,6 +1609,7 @@ void AtomicFile::commit() {
   if (committed_) return;
   if (abandoned_) throw Error("cannot commit '" + temp_path_ + "': the file was abandoned");
   flush();
+  direct_.reset();
   fsync_fd(fd_, temp_path_);
   if (::close(fd_) != 0) {
     fd_ = -1;

@@ -114,6 +114,7 @@ class WriterBase : public PointWriter {
     fingerprint_ = xxh64(desc.data(), desc.size(), 0);
     if (!state) {
       file_ = std::make_unique<fileio::AtomicFile>(path_, size_t(1) << 20, temp_path_);
+      file_->allow_direct_io();  // an output: nothing here reads it back
       if (!header.empty()) file_->write(header.data(), header.size());
       return;
     }
@@ -133,6 +134,7 @@ class WriterBase : public PointWriter {
     const std::string temp =
         temp_path_.empty() ? path_ + ".tmp." + std::to_string(::getpid()) : temp_path_;
     file_ = fileio::AtomicFile::reopen(path_, temp, durable);
+    file_->allow_direct_io();
   }
 
   virtual void encode(const Point* points, size_t n) = 0;

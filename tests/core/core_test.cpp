@@ -1,4 +1,6 @@
+#include <fcntl.h>
 #include <gtest/gtest.h>
+#include <sys/mman.h>
 #include <unistd.h>
 
 #include <algorithm>
@@ -7,10 +9,11 @@
 #include <fstream>
 #include <vector>
 
-#ifdef __GLIBC__
+#if defined(__GLIBC__) && !defined(SPECSTREAM_WITH_JEMALLOC)
 #include <malloc.h>
 #endif
 
+#include "specstream/core/checksum.hpp"
 #include "specstream/core/error.hpp"
 #include "specstream/core/file_io.hpp"
 #include "specstream/core/memory.hpp"
@@ -157,13 +160,139 @@ TEST(FileSource, LargeFileReadsGiveTheFileBytes) {
   fs::remove_all(dir);
 }
 
+// An output allowed direct I/O: once it passes kDirectWriteMinBytes its appends go past the
+// page cache, written by a background thread. The bytes must be the ones written, whatever the
+// sizes of the writes, with checkpoints (the durable prefix and its hash) at unaligned lengths,
+// header patches (in the file and in the block still pending), a reopen at an unaligned
+// length, short transfers; a write error surfaces as the same clear error; and the bytes
+// written directly are not left in the page cache.
+namespace {
+std::string pattern(uint64_t size, uint64_t seed) {
+  std::string bytes(size, '\0');
+  uint64_t x = seed;
+  for (char& c : bytes) {
+    x ^= x << 13, x ^= x >> 7, x ^= x << 17;
+    c = char(x);
+  }
+  return bytes;
+}
+std::string file_bytes(const std::string& path) {
+  std::ifstream in(path, std::ios::binary);
+  return std::string(std::istreambuf_iterator<char>(in), {});
+}
+// Pages of the file from byte `from` on that are in the page cache, of all those pages.
+double cached_fraction(const std::string& path, uint64_t from) {
+  const int fd = ::open(path.c_str(), O_RDONLY);
+  const off_t size = ::lseek(fd, 0, SEEK_END);
+  void* map = ::mmap(nullptr, size_t(size), PROT_READ, MAP_SHARED, fd, 0);
+  const size_t pages = (size_t(size) + 4095) / 4096;
+  std::vector<unsigned char> in(pages);
+  ::mincore(map, size_t(size), in.data());
+  in.erase(in.begin(), in.begin() + std::ptrdiff_t(from / 4096));
+  ::munmap(map, size_t(size));
+  ::close(fd);
+  return double(std::count_if(in.begin(), in.end(), [](unsigned char c) { return c & 1; })) /
+         double(pages);
+}
+bool takes_direct_writes(const fs::path& dir) {
+  const std::string probe = (dir / "probe").string();
+  const int fd = ::open(probe.c_str(), O_WRONLY | O_CREAT | O_DIRECT, 0644);
+  if (fd >= 0) ::close(fd);
+  fs::remove(probe);
+  return fd >= 0;
+}
+}  // namespace
+
+TEST(AtomicFile, DirectAppendsGiveTheBytesWritten) {
+  const fs::path dir = fs::temp_directory_path() / ("ss_dwrite_" + std::to_string(getpid()));
+  fs::create_directories(dir);
+  const std::string target = (dir / "out.bin").string(), temp = (dir / "out.part").string();
+  const uint64_t size = fileio::kDirectWriteMinBytes + (5 << 20) + 777;
+  const std::string want = pattern(size, 0x9E3779B97F4A7C15ull);
+  std::string expect = want;
+  expect.replace(0, 6, "HEADER");
+  fileio::disarm_faults();
+  uint64_t durable = 0;
+  {
+    fileio::AtomicFile f(target, 1 << 20, temp);
+    f.allow_direct_io();
+    const size_t sizes[] = {1, 4095, 333333, 3 << 20, 70000, 4096, 12345};
+    uint64_t at = 0;
+    for (size_t k = 0; at < size; ++k) {
+      const size_t n = std::min<uint64_t>(sizes[k % 7], size - at);
+      f.write(want.data() + at, n);
+      at += n;
+      if (k % 5 == 3 && at > fileio::kDirectWriteMinBytes) {
+        ASSERT_EQ(f.checkpoint(), at);
+        ASSERT_EQ(fs::file_size(temp), at);
+        ASSERT_TRUE(f.durable().hash.has_value());
+        ASSERT_EQ(*f.durable().hash, xxh64(want.data(), at, 0)) << "after " << at << " bytes";
+        if (durable == 0) durable = at;
+      }
+    }
+    // A patch of bytes still pending: the block written later carries it.
+    f.pwrite("TAIL", 4, size - 4);
+    expect.replace(size - 4, 4, "TAIL");
+    f.pwrite("HEADER", 6, 0);
+    f.commit();
+  }
+  ASSERT_GT(durable, 0u);
+  if (takes_direct_writes(dir)) {
+    // (The first kDirectWriteMinBytes go through the page cache.)
+    EXPECT_LT(cached_fraction(target, fileio::kDirectWriteMinBytes + (1 << 20)), 0.1)
+        << "the appends went through the page cache";
+  }
+  EXPECT_TRUE(file_bytes(target) == expect);
+
+  // Killed after a checkpoint at an unaligned length: the reopened file (its durable prefix
+  // checked against the checkpoint's hash) goes on directly, the partial block read back, every
+  // write transferring half of what it asks for.
+  {
+    fileio::AtomicFile f(target + "2", 1 << 20, temp);
+    f.allow_direct_io();
+    f.write(want.data(), durable);
+    (void)f.checkpoint();
+    f.write(want.data() + durable, 1 << 20);  // lost with the kill
+    f.abandon();
+  }
+  {
+    auto f =
+        fileio::AtomicFile::reopen(target + "2", temp, {durable, xxh64(want.data(), durable, 0)});
+    f->allow_direct_io();
+    fileio::arm_fault(fileio::Op::Write, 1, fileio::kShortTransfer, true);
+    for (uint64_t at = durable; at < size; at += 1 << 19)
+      f->write(want.data() + at, std::min<uint64_t>(1 << 19, size - at));
+    f->commit();
+    fileio::disarm_faults();
+  }
+  EXPECT_TRUE(file_bytes(target + "2") == want);
+
+  // A failed direct write: the error names the operation and the file, and nothing is left.
+  try {
+    fileio::AtomicFile f(target + "3");
+    f.allow_direct_io();
+    f.write(want.data(), fileio::kDirectWriteMinBytes);
+    fileio::arm_fault(fileio::Op::Write, 2, EIO);
+    f.write(want.data(), 8 << 20);
+    f.commit();
+    FAIL() << "the write error was lost";
+  } catch (const IoError& e) {
+    EXPECT_EQ(e.error_number(), EIO);
+    EXPECT_NE(std::string(e.what()).find("write"), std::string::npos);
+    EXPECT_NE(std::string(e.what()).find(target + "3"), std::string::npos);
+  }
+  fileio::disarm_faults();
+  EXPECT_FALSE(fs::exists(target + "3"));
+  fs::remove_all(dir);
+}
+
 // limit_heap_fragmentation() keeps blocks above its threshold out of the heap's arenas even
 // after the C library's own threshold has risen: glibc raises it to the size of any mapped
 // block that is freed, after which a 1 MiB block comes from the heap (mallinfo2's count of
 // mapped blocks does not move); with the limit in force it is mapped again. (A block the heap
 // can serve from free space it already holds is served there; malloc_trim empties it first.)
 TEST(Memory, LargeBlocksAreMappedEvenAfterTheDefaultThresholdRose) {
-#if !defined(__GLIBC__) || defined(__SANITIZE_ADDRESS__)
+#if !defined(__GLIBC__) || defined(__SANITIZE_ADDRESS__) || defined(SPECSTREAM_WITH_JEMALLOC)
   GTEST_SKIP() << "needs glibc's own allocator";
 #else
   auto mapped_blocks = [] { return mallinfo2().hblks; };
@@ -219,8 +348,8 @@ TEST(Memory, TrimScratchGivesBackOnlyWhatIsAboveTheKeepSize) {
 // alone leaves resident: 64 MiB of 16 KiB blocks, every other one freed, stay in RssAnon until
 // the call, and most of the freed half leaves it after.
 TEST(Memory, ReleaseFreeHeapReturnsTheHolesBetweenLiveBlocks) {
-#if !defined(__GLIBC__) || defined(__SANITIZE_ADDRESS__)
-  GTEST_SKIP() << "needs glibc's own allocator";
+#if (!defined(__GLIBC__) && !defined(SPECSTREAM_WITH_JEMALLOC)) || defined(__SANITIZE_ADDRESS__)
+  GTEST_SKIP() << "needs glibc's allocator or jemalloc";
 #else
   constexpr size_t kBlock = 16 << 10, kBlocks = 4096;  // 64 MiB, below the mmap threshold
   std::vector<char*> blocks(kBlocks);

@@ -148,6 +148,8 @@ class StreamingHash {
 };
 
 // ---- atomic output file ------------------------------------------------------------------
+class DirectAppender;  // (file_io.cpp)
+
 class AtomicFile {
  public:
   // What a checkpoint made durable: the length of the temporary and the xxHash64 of those
@@ -181,6 +183,12 @@ class AtomicFile {
   AtomicFile(const AtomicFile&) = delete;
   AtomicFile& operator=(const AtomicFile&) = delete;
 
+  // Lets the appends bypass the page cache once the file reaches kDirectWriteMinBytes: from
+  // then on whole 4 KiB blocks are written with O_DIRECT by a background thread, one buffer
+  // behind the caller, and only an unaligned tail (at a checkpoint, a pwrite() or the commit)
+  // goes through the page cache. For large outputs nobody reads back soon; the bytes are the
+  // same. Where the file system refuses O_DIRECT, the writes go through the page cache.
+  void allow_direct_io();
   void write(const void* data, size_t n);  // appends, buffered
   // Writes at an absolute offset (flushes pending appends first); for patching headers.
   void pwrite(const void* data, size_t n, uint64_t offset);
@@ -208,10 +216,22 @@ class AtomicFile {
   // Hashes [0, size) of the file as it is on disk (into hash_), through buffer_.
   void hash_file(uint64_t size);
   void flush();
+  void start_direct();
+  void append_direct(const char* p, size_t n);
+  // Hands the buffer's whole blocks to the direct writer; `all`: also waits for them and
+  // writes the unaligned tail through the page cache, so that the file holds [0, size_).
+  void drain_direct(bool all);
   std::string final_path_, temp_path_;
   int fd_ = -1;
   std::vector<char> buffer_;
+  // Pending appends: bytes [size_ - buffered_, size_) in buffer_, not yet written. With the
+  // direct writer (direct_ set), the bytes [base_, size_) in direct_buffer_ (base_ a multiple
+  // of 4 KiB), of which an unaligned tail may already be in the file through the page cache.
   size_t buffered_ = 0;
+  bool allow_direct_ = false;
+  std::unique_ptr<DirectAppender> direct_;
+  char* direct_buffer_ = nullptr;
+  uint64_t base_ = 0;
   uint64_t size_ = 0;
   bool committed_ = false;
   bool abandoned_ = false;
@@ -284,6 +304,8 @@ class ByteSource {
 // a background thread one 4 MiB block ahead), smaller ones and other files through the page
 // cache; the bytes are the same.
 inline constexpr uint64_t kDirectReadMinBytes = uint64_t(32) << 20;
+// (AtomicFile::allow_direct_io: appends past this length are written with O_DIRECT.)
+inline constexpr uint64_t kDirectWriteMinBytes = uint64_t(32) << 20;
 std::unique_ptr<ByteSource> open_file_source(const std::string& path);
 std::unique_ptr<ByteSource> memory_source(const void* data, size_t n, std::string name);
 
