@@ -10,6 +10,11 @@ option(SPECSTREAM_BUILD_TESTS "Build the GoogleTest suite" ON)
 option(SPECSTREAM_SANITIZE "Build with AddressSanitizer and UBSan" OFF)
 option(SPECSTREAM_FUZZ "Build libFuzzer targets (needs clang)" OFF)
 option(SPECSTREAM_WERROR "Treat warnings as errors" OFF)
+# jemalloc as the heap allocator of every program built here (not under the sanitizers, which
+# bring their own): it keeps freed pages for the next blocks of their size instead of mapping
+# and faulting them in again, which on the benchmark machine (a page fault ~10 us) took the
+# 200 M filter phase from 48-50 s to 42-44 s. core/memory.hpp says what changes with it.
+option(SPECSTREAM_JEMALLOC "Link jemalloc as the heap allocator" ON)
 
 set(CMAKE_CXX_STANDARD 20)
 set(CMAKE_CXX_STANDARD_REQUIRED ON)
@@ -41,6 +46,12 @@ if(SPECSTREAM_SANITIZE)
                          -fno-sanitize=vptr -fno-sanitize-recover=all -fno-omit-frame-pointer)
   target_link_options(specstream_options INTERFACE -fsanitize=address,undefined
                       -fno-sanitize=vptr)
+endif()
+
+if(SPECSTREAM_JEMALLOC AND NOT SPECSTREAM_SANITIZE AND NOT SPECSTREAM_FUZZ)
+  pkg_check_modules(JEMALLOC REQUIRED IMPORTED_TARGET jemalloc)
+  target_link_libraries(specstream_options INTERFACE PkgConfig::JEMALLOC)
+  target_compile_definitions(specstream_options INTERFACE SPECSTREAM_WITH_JEMALLOC=1)
 endif()
 
 # Each module is its own static library, specstream_<module>, linking only the modules below it

@@ -8,7 +8,8 @@ build_dir=${1:-build}
 shift || true
 
 packages=(build-essential cmake pkg-config libfftw3-dev libeigen3-dev libtbb-dev liblz4-dev
-          libxxhash-dev libboost-dev libgtest-dev libcli11-dev nlohmann-json3-dev libpng-dev time)
+          libxxhash-dev libjemalloc-dev libboost-dev libgtest-dev libcli11-dev nlohmann-json3-dev
+          libpng-dev time)
 # Extra packages for the test suite (real scans in libcgal-demo's data, clang for fuzzing).
 if [ "${SPECSTREAM_TEST_DEPS:-0}" = 1 ]; then
   packages+=(libcgal-demo clang libclang-rt-14-dev)

@@ -214,10 +214,12 @@ TEST(Fft, PlansReusedAndThreadsAgree) {
 // held twice: the engine's work array and the filter's copy) the thread holds less than 1 MiB
 // more than before, and the small patch after it gives the same bits as the one before it.
 TEST(Fft, AnOutlierGridsScratchIsNotKept) {
-#if !defined(__GLIBC__) || defined(__SANITIZE_ADDRESS__)
-  GTEST_SKIP() << "needs glibc's own allocator";
+#if (!defined(__GLIBC__) && !defined(SPECSTREAM_WITH_JEMALLOC)) || defined(__SANITIZE_ADDRESS__)
+  GTEST_SKIP() << "needs glibc's allocator or jemalloc";
 #else
-  limit_heap_fragmentation();  // (so that what is freed leaves RssAnon at once)
+  // (So that what is freed leaves RssAnon at once: glibc maps the big blocks, and jemalloc's
+  // free pages are handed back by release_free_heap.)
+  limit_heap_fragmentation();
   const FilterChain chain(parse_filter_chain("gaussian"));
   sda::PatchFrame frame;
   auto run = [&](const HeightGrid& g) {
@@ -234,8 +236,10 @@ TEST(Fft, AnOutlierGridsScratchIsNotKept) {
       400, 400, 1, 1, [](double u, double v) { return std::sin(0.05 * u) * std::cos(0.07 * v); });
   const std::vector<float> before = run(small);
   (void)run(small);
+  release_free_heap();
   const uint64_t held = read_memory_use().rss_anon;
   (void)run(big);
+  release_free_heap();
   const uint64_t after = read_memory_use().rss_anon;
   EXPECT_LT(after, held + (1u << 20)) << "held " << held << ", after the big grid " << after;
   EXPECT_EQ(run(small), before);

@@ -1,5 +1,14 @@
 // Reading this process's memory use from /proc/self/status, for run reports, benchmarks and
-// the tests that prove the memory budget holds.
+// the tests that prove the memory budget holds; and the heap's tuning.
+//
+// The programs built here allocate with jemalloc (CMake option SPECSTREAM_JEMALLOC, on except
+// under the sanitizers; SPECSTREAM_WITH_JEMALLOC is then defined). Its size classes keep the
+// heap from fragmenting and it keeps freed pages for the next block of their size, so the
+// glibc tuning below (limit_heap_fragmentation, RetainedHeapTop) does nothing there, and
+// release_free_heap purges jemalloc's free pages instead. Against glibc with that tuning, the
+// 200 M filter phase took 42-44 s instead of 48-50 s (on a virtual machine where a page
+// fault costs ~10 us: 0.21 M faults instead of 0.8 M), and its peak RssAnon was 345-357 MiB
+// instead of 316 MiB. jemalloc's options are in memory.cpp.
 #pragma once
 
 #include <sys/mman.h>
@@ -19,14 +28,15 @@ struct MemoryUse {
 MemoryUse read_memory_use();
 
 // Serves every heap block of at least `bytes` straight from the kernel (mmap) and hands it
-// back on free, where the C library allows it (glibc; elsewhere nothing changes). glibc's
-// default raises that threshold whenever such a block is freed, after which blocks of tens
-// and hundreds of KiB come from the heap's arenas; in the filter phase (decoded records, patch
-// surfaces, a patch's points, cached for different lengths of time) they leave holes there
-// that a long run never gives back: at 200 M points its RssAnon was 340 MiB against a 304 MiB
-// heap peak, 322 MiB with this. Process-wide and not undone (glibc has no way back to the
-// adaptive threshold). Not for phases that allocate large short-lived arrays over and over:
-// each mapping is faulted in afresh, which more than doubled the layout phase's CPU time.
+// back on free, where the C library allows it (glibc's allocator; elsewhere nothing
+// changes). glibc's default raises that threshold whenever such a block is freed, after
+// which blocks of tens and hundreds of KiB come from the heap's arenas; in the filter phase
+// (decoded records, patch surfaces, a patch's points, cached for different lengths of time)
+// they leave holes there that a long run never gives back: at 200 M points its RssAnon was
+// 340 MiB against a 304 MiB heap peak, 322 MiB with this. Process-wide and not undone (glibc
+// has no way back to the adaptive threshold). Not for phases that allocate large short-lived
+// arrays over and over: each mapping is faulted in afresh, which more than doubled the layout
+// phase's CPU time.
 void limit_heap_fragmentation(size_t bytes = size_t(64) << 10);
 
 // While it lives, every heap arena keeps up to `bytes` of free memory at its top instead of
@@ -45,10 +55,10 @@ class RetainedHeapTop {
   RetainedHeapTop& operator=(const RetainedHeapTop&) = delete;
 };
 
-// Hands the whole free pages inside the heap's arenas back to the kernel (glibc's malloc_trim;
-// elsewhere nothing happens). For a phase boundary: what the phase before left free (holes
-// between blocks that are still in use, which the heap cannot give back by itself) would
-// otherwise stay resident under the next phase's own peak.
+// Hands the whole free pages inside the heap's arenas back to the kernel (jemalloc's purge of
+// every arena, glibc's malloc_trim; elsewhere nothing happens). For a phase boundary: what the
+// phase before left free (holes between blocks that are still in use, which the heap cannot give
+// back by itself) would otherwise stay resident under the next phase's own peak.
 void release_free_heap();
 
 // Large arrays that are filled once and then read: asking for transparent huge pages makes
