@@ -13,7 +13,7 @@ option(SPECSTREAM_WERROR "Treat warnings as errors" OFF)
 # jemalloc as the heap allocator of every program built here (not under the sanitizers, which
 # bring their own): it keeps freed pages for the next blocks of their size instead of mapping
 # and faulting them in again, which on the benchmark machine (a page fault ~10 us) took the
-# 200 M filter phase from 48-50 s to 42-44 s. core/memory.hpp says what changes with it.
+# 200 M re-filter from 48-50 s to 42-44 s. core/memory.hpp says what changes with it.
 option(SPECSTREAM_JEMALLOC "Link jemalloc as the heap allocator" ON)
 
 set(CMAKE_CXX_STANDARD 20)

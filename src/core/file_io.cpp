@@ -741,6 +741,31 @@ class FileSource final : public ByteSource {
   std::optional<uint64_t> size_;
 };
 
+// ---- direct I/O (DirectFileSource, DirectAppender) ------------------------------------------
+// O_DIRECT transfers need buffers, offsets and lengths aligned to the device's logical block;
+// 4 KiB covers every device here.
+constexpr size_t kDirectAlign = 4096;
+
+struct AlignedFree {
+  void operator()(char* p) const { std::free(p); }
+};
+using AlignedBuffer = std::unique_ptr<char, AlignedFree>;
+
+AlignedBuffer aligned_buffer(size_t bytes) {  // (bytes: a multiple of kDirectAlign)
+  AlignedBuffer b(static_cast<char*>(std::aligned_alloc(kDirectAlign, bytes)));
+  if (!b) throw std::bad_alloc();
+  return b;
+}
+
+// -1 when the file cannot be opened with O_DIRECT (the caller goes through the page cache).
+int open_direct(const std::string& path, int flags) {
+  int fd;
+  do {
+    fd = ::open(path.c_str(), flags | O_CLOEXEC | O_DIRECT);
+  } while (fd < 0 && errno == EINTR);
+  return fd;
+}
+
 // A large regular file, read with O_DIRECT by a background thread one block ahead of the
 // parser. Through the page cache, a cold 7.2 GB scan cost the parsing thread 10-12 s of system
 // time (against 3 s when cached) and filled the page cache with bytes read once, evicting the
@@ -750,15 +775,12 @@ class FileSource final : public ByteSource {
 class DirectFileSource final : public ByteSource {
  public:
   static constexpr size_t kBlock = size_t(4) << 20;
-  static constexpr size_t kAlign = 4096;
+  static constexpr size_t kAlign = kDirectAlign;
 
   // Null when the file cannot be opened for direct reads (then FileSource reads it).
   // `plain` gives up its descriptor to the new source (for the reads through the page cache).
   static std::unique_ptr<ByteSource> open(const std::string& path, FileSource& plain) {
-    int fd;
-    do {
-      fd = ::open(path.c_str(), O_RDONLY | O_CLOEXEC | O_DIRECT);
-    } while (fd < 0 && errno == EINTR);
+    const int fd = open_direct(path, O_RDONLY);
     if (fd < 0) return nullptr;
     const uint64_t size = *plain.size();
     return std::unique_ptr<ByteSource>(new DirectFileSource(path, fd, plain.release_fd(), size));
@@ -797,14 +819,10 @@ class DirectFileSource final : public ByteSource {
     bool full = false;  // filled by the reader, not yet handed back by the parser
     bool last = false;  // nothing follows (end of file, or the reader's error)
   };
-  struct AlignedFree {
-    void operator()(char* p) const { std::free(p); }
-  };
 
   DirectFileSource(const std::string& path, int direct_fd, int buffered_fd, uint64_t size)
       : path_(path), direct_fd_(direct_fd), buffered_fd_(buffered_fd), size_(size) {
-    memory_.reset(static_cast<char*>(std::aligned_alloc(kAlign, 2 * kBlock)));
-    if (!memory_) throw std::bad_alloc();
+    memory_ = aligned_buffer(2 * kBlock);
     blocks_[0].data = memory_.get();
     blocks_[1].data = memory_.get() + kBlock;
     reader_ = std::thread([this] { read_ahead(); });
@@ -899,7 +917,7 @@ class DirectFileSource final : public ByteSource {
   std::string path_;
   int direct_fd_, buffered_fd_;
   std::optional<uint64_t> size_;
-  std::unique_ptr<char, AlignedFree> memory_;
+  AlignedBuffer memory_;
   std::array<Block, 2> blocks_;
   std::mutex mutex_;
   std::condition_variable changed_;
@@ -1234,21 +1252,18 @@ std::string hex64(uint64_t v) {
 
 // ---- direct appends -------------------------------------------------------------------------
 // An AtomicFile's whole 4 KiB blocks, written with O_DIRECT by a background thread while the
-// caller fills the other of two buffers. Through the page cache, writing a 7.2 GB output cost
-// the writing thread 7 s of system time on the benchmark machine (every page of the cache
-// is memory the kernel takes and fills first), written straight to the device 0.6 s; and the
-// thread does not wait for the device either way.
+// caller fills the other of two buffers. Through the page cache, every page written is memory
+// the kernel takes and fills first: on the benchmark machine `dd` of 7.1 GB spent 7.0 s in the
+// kernel that way and 0.6 s with O_DIRECT, and the 200 M re-filter's system time went from
+// 15-17 s to 8-9 s with this. The caller does not wait for the device either way.
 class DirectAppender {
  public:
-  static constexpr size_t kAlign = 4096;
+  static constexpr size_t kAlign = kDirectAlign;
 
   // Null when `path` cannot be opened for direct writes (then the page cache takes them).
   static std::unique_ptr<DirectAppender> open(const std::string& path, int buffered_fd,
                                               size_t buffer_bytes) {
-    int fd;
-    do {
-      fd = ::open(path.c_str(), O_WRONLY | O_CLOEXEC | O_DIRECT);
-    } while (fd < 0 && errno == EINTR);
+    const int fd = open_direct(path, O_WRONLY);
     if (fd < 0) return nullptr;
     const size_t cap = std::max<size_t>(64u << 10, (buffer_bytes + kAlign - 1) / kAlign * kAlign);
     return std::unique_ptr<DirectAppender>(new DirectAppender(path, fd, buffered_fd, cap));
@@ -1292,16 +1307,13 @@ class DirectAppender {
   }
 
  private:
-  struct AlignedFree {
-    void operator()(char* p) const { std::free(p); }
-  };
-
   DirectAppender(const std::string& path, int direct_fd, int buffered_fd, size_t capacity)
       : path_(path), direct_fd_(direct_fd), buffered_fd_(buffered_fd), capacity_(capacity) {
-    memory_.reset(static_cast<char*>(std::aligned_alloc(kAlign, 2 * capacity)));
-    if (!memory_) {
+    try {
+      memory_ = aligned_buffer(2 * capacity);
+    } catch (...) {
       ::close(direct_fd_);
-      throw std::bad_alloc();
+      throw;
     }
     buffers_[0] = memory_.get();
     buffers_[1] = memory_.get() + capacity;
@@ -1364,7 +1376,7 @@ class DirectAppender {
   std::string path_;
   int direct_fd_, buffered_fd_;  // the second is the AtomicFile's
   size_t capacity_;
-  std::unique_ptr<char, AlignedFree> memory_;
+  AlignedBuffer memory_;
   std::array<char*, 2> buffers_{};
   int current_ = 0;  // the caller's side
   std::mutex mutex_;

@@ -21,9 +21,9 @@
 // jemalloc's options for every program that links this file (it reads the symbol when it
 // starts; MALLOC_CONF in the environment still adds to it). One arena instead of four per
 // CPU: each arena keeps its own freed pages, and with 8 arenas the 2 M point layout under
-// --memory 48MiB peaked at 43.6-45.0 MiB (once 61.7 MiB), with one at 41.4-42.3 MiB; two
-// threads barely contend for it (the threads' caches serve most blocks), and the 200 M filter
-// phase took as long.
+// --memory 48MiB peaked at 43.6-45.0 MiB (once 61.7 MiB), with one at 41.1-42.7 MiB; two
+// threads barely contend for it (the threads' caches serve most blocks), and the 200 M
+// re-filter took as long.
 extern "C" {
 const char* malloc_conf = "narenas:1";
 }

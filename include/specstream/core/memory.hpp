@@ -6,7 +6,7 @@
 // heap from fragmenting and it keeps freed pages for the next block of their size, so the
 // glibc tuning below (limit_heap_fragmentation, RetainedHeapTop) does nothing there, and
 // release_free_heap purges jemalloc's free pages instead. Against glibc with that tuning, the
-// 200 M filter phase took 42-44 s instead of 48-50 s (on a virtual machine where a page
+// 200 M re-filter took 42-44 s instead of 48-50 s (on a virtual machine where a page
 // fault costs ~10 us: 0.21 M faults instead of 0.8 M), and its peak RssAnon was 345-357 MiB
 // instead of 316 MiB. jemalloc's options are in memory.cpp.
 #pragma once
