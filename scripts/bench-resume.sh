@@ -147,7 +147,7 @@ doc = ["# Resume benchmark (issue 6)", "",
        "had finished (SPECSTREAM_TRACE); 'continued from' is the item the next run's "
        "engine continued that phase from (SPECSTREAM_RESUME_LOG, the same as a run report's "
        "`resumed_from`); their difference is the work the kill cost (finished but not yet "
-       "journaled: at most one unit, --unit-points (default 1,048,576) points, or one layout "
+       "journaled: at most one unit, --unit-points (default 4,194,304) points, or one layout "
        "unit of blocks, plus the units in flight). The BSP journals its own units (a group of "
        "streamed splits, distributed points, emitted blocks; docs/resume.md).", "",
        table, "", summary, ""]

@@ -313,7 +313,7 @@ for i, r in enumerate(runs):
 per = {}
 for k in kills: per.setdefault(k['phase'], []).append(k)
 # The engine's default --unit-points (the soak's runs use the default).
-U = int(os.environ.get('UNIT_POINTS', '1048576'))
+U = int(os.environ.get('UNIT_POINTS', '4194304'))
 one_unit = {'import': f'{U:,} points', 'bsp': f'{U:,} points written (out of core; x G/8 '
             'with G > 8 partition files), a group of streamed splits (<= 3 passes); the build '
             '(in core)', 'layout': f'{max(1, U // 65536)} blocks',
