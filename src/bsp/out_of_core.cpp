@@ -233,14 +233,21 @@ bool hash_prefix(const std::string& path, uint64_t size, fileio::StreamingHash& 
 }
 
 // Appends partition records (`record` bytes each) to a temporary partition file through a
-// bounded buffer (plain write(2)), keeping the xxHash64 of everything in the file. A resumed writer
+// bounded buffer (plain write(2)), keeping the xxHash64 of everything in the file. A writer
+// whose file is fsynced at checkpoints (`writeback`) starts the disk writing each buffer as it
+// is written, so that a checkpoint's fsync finds little left to write. A resumed writer
 // continues a file that a killed process left: cut back to the length its checkpoint recorded (the
 // caller has checked that prefix against the recorded hash, which it passes in).
 class RecWriter {
  public:
   RecWriter(std::string path, std::byte* buffer, size_t capacity_records, size_t record,
-            uint64_t keep_bytes = 0, const fileio::StreamingHash* prefix_hash = nullptr)
-      : path_(std::move(path)), buf_(buffer), cap_(capacity_records * record), rec_(record) {
+            bool writeback, uint64_t keep_bytes = 0,
+            const fileio::StreamingHash* prefix_hash = nullptr)
+      : path_(std::move(path)),
+        buf_(buffer),
+        cap_(capacity_records * record),
+        rec_(record),
+        writeback_(writeback) {
     const int trunc = keep_bytes == 0 ? O_TRUNC : 0;
     fd_ = fileio::open_for_write(path_, trunc, 0600);
     // The file's name must be durable before a journaled unit names it (an fsync of the file
@@ -293,6 +300,7 @@ class RecWriter {
   void flush() {
     if (used_ == 0) return;
     fileio::write_all(fd_, buf_, used_, path_);
+    if (writeback_) fileio::start_writeback(fd_, size_, used_);
     hash_.update(buf_, used_);
     size_ += used_;
     written_ += used_;
@@ -301,6 +309,7 @@ class RecWriter {
   std::string path_;
   std::byte* buf_;
   size_t cap_, rec_, used_ = 0;  // (bytes)
+  bool writeback_;
   int fd_ = -1;
   uint64_t size_ = 0, written_ = 0;
   fileio::StreamingHash hash_;
@@ -1362,7 +1371,8 @@ class Builder {
       slot[b.node] = int32_t(s);
       const bool cont = units && from > 0;
       w[s] = std::make_unique<RecWriter>(bucket_path(b.node), buffers.data() + s * cap * R, cap, R,
-                                         cont ? b.bytes : 0, cont ? &group_hash_[s] : nullptr);
+                                         journaled_, cont ? b.bytes : 0,
+                                         cont ? &group_hash_[s] : nullptr);
     }
     auto record = [&] {
       for (size_t s = 0; s < G; ++s) {
