@@ -32,10 +32,11 @@ struct EngineParams {
   uint64_t memory = 1ull << 30;   // budget for private memory (bytes)
   // Points per journaled unit of a resumable run (import, records and output units; layout
   // units are whole blocks, at least one). Checkpoint spacing only: never changes the output.
-  // Every unit costs a few fsyncs in the serial writers, each a journal commit and a flush of
-  // the disk's cache (1-20 ms here) that the phase waits for. At 1 M they were 19 s of a 200 M
-  // point run (221 s); at 4 M the run took 195.5 s against 208.3 s at 1 M. A kill redoes at
-  // most about a second of work: the slowest phases do 4.5-6 M points a second.
+  // Every unit costs a few fsyncs in the serial writers that the phase waits for: a journal
+  // commit, and the disk taking what the unit wrote. At 1 M they were 19 s of a 200 M point
+  // run (221 s under strace; under 1 ms to 19 ms each); at 4 M the run took 195.5 s against
+  // 208.3 s at 1 M. A kill redoes at most about a second of work: the slowest phases do
+  // 4.5-6 M points a second.
   uint64_t unit_points = 1ull << 22;
 };
 
